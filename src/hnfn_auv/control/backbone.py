@@ -56,9 +56,9 @@ from typing import Any, Literal
 
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-__all__ = ["BackboneAdaptationSettings", "BackboneRLS", "rls_update"]
+__all__ = ["BackboneAdaptationSettings", "BackboneRLS", "IncrementOffset", "rls_update"]
 
 _OUTPUTS = ("u", "v", "w", "p", "q", "r")
 
@@ -85,8 +85,13 @@ class BackboneAdaptationSettings(BaseModel):
     window: int = Field(10, ge=1, le=50, description="samples m of the prediction whose error is learnt (ŷ(k+m) from y(k))")
     stride: int = Field(5, ge=1, le=50, description="samples between the starts of two windows")
     dead_zone: float = Field(1.0, ge=0, description="no update while |e| ≤ dead_zone × error_std × y's training spread")
+    offset_outputs: tuple[str, ...] = Field((), description="sub-models whose increment offset (a constant acceleration the "
+                                            "model misses) is estimated from the prediction errors (IncrementOffset; on "
+                                            "whenever non-empty, independent of `enabled`)")
+    offset_time_s: float = Field(10.0, gt=0, description="time constant of the offset estimate (s)")
+    offset_bound: float = Field(0.05, gt=0, description="bound of |offset| (y's training spread per sample)")
 
-    @field_validator("gain_outputs", "bias_outputs", "dynamics_outputs")
+    @field_validator("gain_outputs", "bias_outputs", "dynamics_outputs", "offset_outputs")
     @classmethod
     def _outputs(cls, v):
         bad = [o for o in v if o not in _OUTPUTS]
@@ -98,6 +103,13 @@ class BackboneAdaptationSettings(BaseModel):
     def outputs(self) -> tuple[str, ...]:
         """Every adapted sub-model."""
         return tuple(o for o in _OUTPUTS if o in self.gain_outputs + self.bias_outputs + self.dynamics_outputs)
+
+    @model_validator(mode="after")
+    def _one_intercept(self):
+        both = sorted(set(self.offset_outputs) & set(self.bias_outputs)) if self.enabled else []
+        if both:
+            raise ValueError(f"offset_outputs and bias_outputs both adapt the intercept of {both}: choose one")
+        return self
 
     @field_validator("gain_range")
     @classmethod
@@ -317,3 +329,89 @@ class BackboneRLS:
 #: one-sided difference step of the window's parameter sensitivities (θ's units) [choice: the
 #: window's prediction is nearly linear in θ; 1e-3 is far above the rollout's round-off]
 FD_STEP = 1e-3
+
+
+class IncrementOffset:
+    """Offset-free prediction: an estimated per-sample offset d_o of each output o in
+    ``offset_outputs`` that the model misses (a changed damping or thrust at the speed flown, a trim
+    moment), added to the controllers' predictions as a ramp: ν̂_o(k+j) + (n_o + j) d_o at the j-th
+    predicted sample (j = 1..H), n_o the samples since y_o was last measured (the identifier's own
+    free run since then lacks the offset too).
+
+    At every sample where y_o is measured, with ŷ_o the identifier's prediction of it (its free run
+    over the n_o samples since y_o's last measurement: n_o = 5 for u from the 2 Hz DVL, 1 at the
+    IMU's rate), the per-sample error (y_o − ŷ_o) / n_o is low-passed,
+
+        d_o ← Π(d_o + α ((y_o − ŷ_o) / n_o − d_o)),   α = n_o Δt / T,   |d_o| ≤ ``offset_bound`` · s_y,
+
+    with time constant T (``offset_time_s``): the disturbance model of offset-free MPC (a constant
+    disturbance on the model's increment), estimated from the identifier's own prediction errors.
+    **[choice, measured: docs/control.md]** The offset is added to the prediction, not written into
+    the model's intercept: the increment models' lag coefficients nearly cancel (u: 1.617 − 2.116 +
+    0.371 + 0.128), so a constant fed into the model's own recursion grows about quadratically (an
+    intercept of 10⁻³ m/s per sample moved the 10-sample prediction of u by 0.12 m/s and p, r with it)
+    and flying with it in the intercept lost every run (yaw RMSE 34–97°, 3 seeds). Kept outside,
+    it moves the predicted output only, not the model's effectiveness, poles or couplings, and the
+    responses (the controllers' sensitivities) are unchanged.
+    """
+
+    def __init__(self, settings: BackboneAdaptationSettings, model, dt: float):
+        self.settings = s = settings
+        self.dt = float(dt)
+        outs = tuple(model.output_names)
+        self.output_names = outs
+        o_list, bounds = [], []
+        for j, sm in enumerate(model.submodels):
+            if sm.output not in s.offset_outputs:
+                continue
+            ro, N = int(model._SI[j, 4]), int(model._SI[j, 1])
+            o = outs.index(sm.output)
+            own = [ro + q for q in range(N) if model._RI[ro + q, 0] == 1 and model._RI[ro + q, 1] == o and model._RI[ro + q, 2] == 0]
+            s_y = float(abs(model._RF[own[0], 1])) if own else 1.0  # y's training spread (as BackboneRLS)
+            o_list.append(o)
+            bounds.append(s.offset_bound * s_y)
+        self._o = np.array(o_list, dtype=np.int64)
+        self._bound = np.array(bounds)
+        self.bind(None)
+
+    def bind(self, online) -> None:
+        """Start a new run: the offsets start at zero."""
+        self.d = np.zeros(self._o.size)
+        self.n = np.ones(self._o.size)  # samples since each output was last measured (after this sample's update)
+        self._since = np.zeros(self._o.size)
+        self.updates = 0
+
+    def update(self, online, y_meas: np.ndarray) -> None:
+        """With the measurement of this sample (NaN: not measured), before the controller predicts."""
+        self._since += 1.0
+        if not online.has_state:
+            self.n[:] = 0.0
+            self._since[:] = 0.0
+            return
+        pred = online.prediction
+        for a, o in enumerate(self._o):
+            e = y_meas[o] - pred[o]
+            if not math.isfinite(e):
+                self.n[a] = self._since[a]  # a free run since the last measurement
+                continue
+            n = max(self._since[a], 1.0)
+            alpha = min(1.0, n * self.dt / self.settings.offset_time_s)
+            b = self._bound[a]
+            self.d[a] = min(max(self.d[a] + alpha * (e / n - self.d[a]), -b), b)
+            self._since[a] = 0.0
+            self.n[a] = 0.0
+            self.updates += 1
+
+    def correct(self, nu: np.ndarray) -> np.ndarray:
+        """Add the offsets' ramps to predicted outputs ``nu`` (H, n_outputs), in place; returns it."""
+        H = nu.shape[0]
+        for a, o in enumerate(self._o):
+            nu[:, o] += (self.n[a] + np.arange(1, H + 1)) * self.d[a]
+        return nu
+
+    def offsets(self) -> dict[str, float]:
+        """The current offset per output (y's units per sample)."""
+        return {self.output_names[o]: float(v) for o, v in zip(self._o, self.d)}
+
+    def stats(self) -> dict[str, Any]:
+        return {"offset_updates": int(self.updates), "offsets": self.offsets()}

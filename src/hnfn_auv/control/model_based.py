@@ -272,6 +272,12 @@ class HNFNPredictor:
             from hnfn_auv.control.backbone import BackboneRLS
 
             self.backbone = BackboneRLS(backbone, self.online.model, self.online.model.dt)
+        #: the offset-free increment offsets (control/backbone.py IncrementOffset), or None
+        self.offset = None
+        if backbone is not None and backbone.offset_outputs:
+            from hnfn_auv.control.backbone import IncrementOffset
+
+            self.offset = IncrementOffset(backbone, self.online.model, self.online.model.dt)
         self._bind()
 
     def _bind(self) -> None:
@@ -281,6 +287,8 @@ class HNFNPredictor:
         self._a0 = np.full(len(self.aux), np.nan)
         if self.backbone is not None:
             self.backbone.bind(self.online)
+        if self.offset is not None:
+            self.offset.bind(self.online)
 
     def input_domain(self) -> tuple[np.ndarray, np.ndarray]:
         """Per identifier input, the range the model was trained on (the normalised regressor's
@@ -327,7 +335,9 @@ class HNFNPredictor:
             self._started = True
         self._ym = np.where(fresh[_I_NU], nu, np.nan) if fresh.shape == (12,) else nu.copy()
         self._a0 = np.where(fresh[self._i_aux], a, np.nan) if (self.aux and fresh.shape == (12,)) else a.copy()
-        if self.backbone is not None and self.adapt:  # the backbone learns before this sample's predictions
+        if self.offset is not None and self.adapt:  # the offsets, then the backbone learn before this sample's predictions
+            self.offset.update(self.online, self._ym)
+        if self.backbone is not None and self.adapt:
             self.backbone.update(self.online, self._ym)
         L = self.restart_gain
         if L < 1.0 and self.online.has_state:  # an observer: the model's prediction corrected by L × the innovation
@@ -338,19 +348,21 @@ class HNFNPredictor:
 
     def backbone_stats(self) -> dict[str, Any]:
         """Counts of the backbone adaptation (empty without it)."""
-        return {} if self.backbone is None else self.backbone.stats()
+        return {**({} if self.backbone is None else self.backbone.stats()), **({} if self.offset is None else self.offset.stats())}
 
     def rollout(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ν̂(k+1..k+H) (H, 6) under ``tau`` (H, nu, identifier order), and dν̂(k+1)/dτ(k) (6, nu)
         (:meth:`OnlineIdentifier.rollout` from the observed measurement)."""
-        return self.online.rollout(tau, self._y0, self._a0)
+        nu, sens = self.online.rollout(tau, self._y0, self._a0)
+        return (nu if self.offset is None else self.offset.correct(nu)), sens
 
     def responses(self, tau: np.ndarray, h: np.ndarray, held: bool = False, G: np.ndarray | None = None,
                   which: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Nominal ν̂ (H, 6) and responses G (H, 6, nu) (:meth:`OnlineIdentifier.responses` from the
         observed measurement). With ``G`` and ``which`` given, only the columns ``which`` are
         recomputed, the others kept (in place)."""
-        return self.online.responses(tau, h, held, self._y0, self._a0, G, which)
+        nu, G = self.online.responses(tau, h, held, self._y0, self._a0, G, which)
+        return (nu if self.offset is None else self.offset.correct(nu)), G
 
     def learn(self, tau: np.ndarray, adapt: bool = True) -> None:
         """Feed the applied command (identifier order) and the observed measurement to the
@@ -450,6 +462,8 @@ class TwoDOFSettings(BaseModel):
     refresh_all: bool = Field(False, description="recompute the response to every input each sample (default: one input per sample, in turn)")
     refresh_period: int = Field(2, ge=1, le=30, description="samples between two refreshes of one input's response (with refresh_all false)")
     stay_in_model_domain: bool = Field(True, description="keep commands inside the input range the model was trained on")
+    domain_margin: float = Field(0.0, ge=0, le=1, description="the model's input range widened on each side by this fraction "
+                                 "of the input's actuator range (with stay_in_model_domain)")
     restart_gain: float = Field(1.0, gt=0, le=1, description="1: restart from the measurement; < 1: the model's prediction "
                                 "corrected by this fraction of the innovation (against sensor noise)")
     model_step_limit: float = Field(MODEL_STEP_LIMIT, gt=0, le=2, description="largest fraction of its one-step error one on-line "
@@ -508,7 +522,8 @@ class _ModelBased:
         dlo, dhi = self.predictor.input_domain()
         self.cmin, self.cmax = self.umin.copy(), self.umax.copy()
         if self.settings.stay_in_model_domain:
-            lo, hi = np.maximum(self.umin, dlo), np.minimum(self.umax, dhi)
+            pad = self.settings.domain_margin * self.urange
+            lo, hi = np.maximum(self.umin, dlo - pad), np.minimum(self.umax, dhi + pad)
             ok = lo < hi
             self.cmin[ok], self.cmax[ok] = lo[ok], hi[ok]
         #: first command / plan: the middle of the model's input range (its training data), within the limits
