@@ -46,7 +46,9 @@ def test_qp_solution_respects_the_limits_and_matches_scipy_on_a_small_case():
 
 
 def test_restart_from_the_latest_measurement():
-    ctl = build_hnfn_mpc(unsw_model(), CTX)
+    # without the offset-free ramp on u (on by default; tests/test_backbone.py tests it), the first
+    # predicted sample is exactly the identifier's own step from the measurement
+    ctl = build_hnfn_mpc(unsw_model(), CTX, {"backbone": {"offset_outputs": []}})
     ref = Reference(0.0, 0.0, 0.0, 0.0, 0.8)
     for k in range(5):
         ctl.step(_meas(), ref, 0.1)

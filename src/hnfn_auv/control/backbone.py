@@ -85,7 +85,7 @@ class BackboneAdaptationSettings(BaseModel):
     window: int = Field(10, ge=1, le=50, description="samples m of the prediction whose error is learnt (ŷ(k+m) from y(k))")
     stride: int = Field(5, ge=1, le=50, description="samples between the starts of two windows")
     dead_zone: float = Field(1.0, ge=0, description="no update while |e| ≤ dead_zone × error_std × y's training spread")
-    offset_outputs: tuple[str, ...] = Field((), description="sub-models whose increment offset (a constant acceleration the "
+    offset_outputs: tuple[str, ...] = Field(("u",), description="sub-models whose increment offset (a constant acceleration the "
                                             "model misses) is estimated from the prediction errors (IncrementOffset; on "
                                             "whenever non-empty, independent of `enabled`)")
     offset_time_s: float = Field(10.0, gt=0, description="time constant of the offset estimate (s)")

@@ -462,8 +462,8 @@ class TwoDOFSettings(BaseModel):
     refresh_all: bool = Field(False, description="recompute the response to every input each sample (default: one input per sample, in turn)")
     refresh_period: int = Field(2, ge=1, le=30, description="samples between two refreshes of one input's response (with refresh_all false)")
     stay_in_model_domain: bool = Field(True, description="keep commands inside the input range the model was trained on")
-    domain_margin: float = Field(0.0, ge=0, le=1, description="the model's input range widened on each side by this fraction "
-                                 "of the input's actuator range (with stay_in_model_domain)")
+    domain_margin: float = Field(0.0, ge=0, le=1, description="the model's input range widened by this fraction of the input's "
+                                 "actuator range, away from the range's middle only (with stay_in_model_domain)")
     restart_gain: float = Field(1.0, gt=0, le=1, description="1: restart from the measurement; < 1: the model's prediction "
                                 "corrected by this fraction of the innovation (against sensor noise)")
     model_step_limit: float = Field(MODEL_STEP_LIMIT, gt=0, le=2, description="largest fraction of its one-step error one on-line "
@@ -522,8 +522,13 @@ class _ModelBased:
         dlo, dhi = self.predictor.input_domain()
         self.cmin, self.cmax = self.umin.copy(), self.umax.copy()
         if self.settings.stay_in_model_domain:
+            # the margin widens an end only away from the middle of the actuator range (larger
+            # commands, which a weaker or heavier plant needs), never towards it (smaller ones, e.g.
+            # reverse thrust, than the model was trained on) [choice, docs/control.md]
             pad = self.settings.domain_margin * self.urange
-            lo, hi = np.maximum(self.umin, dlo - pad), np.minimum(self.umax, dhi + pad)
+            amid = 0.5 * (self.umin + self.umax)
+            lo = np.maximum(self.umin, np.where(dlo < amid, dlo - pad, dlo))
+            hi = np.minimum(self.umax, np.where(dhi > amid, dhi + pad, dhi))
             ok = lo < hi
             self.cmin[ok], self.cmax[ok] = lo[ok], hi[ok]
         #: first command / plan: the middle of the model's input range (its training data), within the limits

@@ -80,8 +80,8 @@ class MPCSettings(BaseModel):
     r_u: float = Field(1e-4, ge=0, description="input weight about the middle of the range (normalised)")
     step_fraction: float = Field(0.02, gt=0, le=0.5, description="finite-difference step of the rollout responses, of each input's range")
     stay_in_model_domain: bool = Field(True, description="keep commands inside the input range the model was trained on")
-    domain_margin: float = Field(0.0, ge=0, le=1, description="the model's input range widened on each side by this fraction "
-                                 "of the input's actuator range (with stay_in_model_domain)")
+    domain_margin: float = Field(0.05, ge=0, le=1, description="the model's input range widened by this fraction of the input's "
+                                 "actuator range, away from the range's middle only (with stay_in_model_domain)")
     restart_gain: float = Field(1.0, gt=0, le=1, description="1: restart from the measurement; < 1: the model's prediction "
                                 "corrected by this fraction of the innovation (against sensor noise)")
     model_step_limit: float = Field(MODEL_STEP_LIMIT, gt=0, le=2, description="largest fraction of its one-step error one on-line "
