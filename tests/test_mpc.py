@@ -153,3 +153,21 @@ def test_restart_gain_below_one_blends_the_measurement_into_the_prediction():
     np.testing.assert_array_equal(ctl.predictor._ym, m.y[6:12])  # the identifier still learns from the measurement
     z0, w0, _ = ctl._loops_now(m, ref)
     assert 0.0 < z0[1] < 0.1 * 0.5  # pitch: a quarter of the 0.1 rad innovation (plus the predicted motion)
+
+
+def test_domain_margin_widens_the_model_range_away_from_the_middle_only():
+    """``domain_margin``: each end of the model's input range moves out by the margin × the actuator
+    range only where it lies away from the actuator range's middle (larger commands), clipped to
+    the limits; an end towards the middle (the thrust's low end, near zero) is kept."""
+    narrow = build_hnfn_mpc(unsw_model(), CTX, {"domain_margin": 0.0})
+    wide = build_hnfn_mpc(unsw_model(), CTX, {"domain_margin": 0.05})
+    pad = 0.05 * wide.urange
+    mid = 0.5 * (wide.umin + wide.umax)
+    for i in range(3):
+        lo, hi = narrow.cmin[i], narrow.cmax[i]
+        exp_lo = max(wide.umin[i], lo - pad[i]) if lo < mid[i] else lo
+        exp_hi = min(wide.umax[i], hi + pad[i]) if hi > mid[i] else hi
+        assert wide.cmin[i] == pytest.approx(exp_lo) and wide.cmax[i] == pytest.approx(exp_hi)
+    x = wide.predictor.online.input_names.index("X")
+    assert narrow.cmin[x] > 0 and wide.cmin[x] == narrow.cmin[x]  # no reverse thrust
+    assert wide.cmax[x] > narrow.cmax[x]
