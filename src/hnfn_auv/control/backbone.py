@@ -47,6 +47,11 @@ with the guards:
 The corrections are written into the running identifier's coefficients (in place), so the
 rollouts, responses and the analytic sensitivity of both controllers use the adapted model; the
 model as loaded is kept as the template (``reset`` starts from it).
+
+:class:`IncrementOffset` (``offset_outputs``, on by default for u, independent of ``enabled``) is
+the offset-free part: a per-sample offset of chosen outputs, estimated from the identifier's own
+prediction errors and added to the controllers' predictions as a ramp, outside the model (see its
+doc; docs/control.md, "Model-based control when the plant changes").
 """
 
 from __future__ import annotations
