@@ -56,7 +56,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from hnfn_auv.vehicle.sensors import MEAS_INDEX, NU_NAMES
 
 __all__ = ["EstimatorSettings", "ModelStateEstimator", "AdaptationGuard", "ControllerEstimation", "STATE_NAMES", "kf_step",
-           "parameter_blocks", "switch_rule"]
+           "parameter_blocks", "switch_rule", "CurrentSettings", "CurrentEstimator", "current_switch_rule", "body_from_ned"]
 
 #: the estimated channels, in the estimator's state order
 STATE_NAMES = NU_NAMES + ("phi", "theta", "psi")
@@ -448,6 +448,229 @@ def switch_rule(noise_std: np.ndarray, active: bool, threshold_deg: float) -> bo
     return sd > threshold_deg
 
 
+# ----------------------------------------------------------------------------- water current
+
+
+class CurrentSettings(BaseModel):
+    """The ``[current]`` table of a model-based controller file (:class:`CurrentEstimator`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool | Literal["auto"] = Field(
+        "auto", description="estimate the water current and feed the model water-relative velocities (false: never; "
+        "auto: only while the estimated current is significant, current_switch_rule)")
+    threshold_m_s: float = Field(
+        0.0, ge=0, description="auto: on while |current| exceeds this (m/s) and is significant; off below 0.8 of it. "
+        "0: the half-width of the sway range the model was trained on (a current below it keeps the crabbing "
+        "vehicle's over-ground sway inside the model's domain)")
+    significance: float = Field(3.0, gt=0, description="auto: the estimate must also differ from zero by this many of its "
+                                "own std (Mahalanobis distance)")
+    drift_m_s: float = Field(0.1, gt=0, description="random walk of the current: this much change (m/s) ...")
+    drift_time_s: float = Field(600.0, gt=0, description="... over this time (s); [choice: a tidal current's rate of change]")
+    prior_m_s: float = Field(0.5, gt=0, description="prior std of each horizontal component (m/s)")
+    noise_time_s: float = Field(30.0, gt=0, description="time constant (s) of the innovations' variance estimate")
+    channels: tuple[Literal["u", "v", "w"], ...] = Field(
+        ("v",), min_length=1, description="body velocities whose innovations measure the current [choice: sway only; "
+        "surge responds to a velocity offset on the time scale of minutes, so its innovation says little about the "
+        "current and much about the surge model's error]")
+
+
+def body_from_ned(phi: float, theta: float, psi: float) -> np.ndarray:
+    """R(Θ)ᵀ (3, 3): body-frame components of a NED vector (zyx Euler angles)."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    R = np.array([[cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st],
+                  [sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf],
+                  [-st, ct * sf, ct * cf]])
+    return R.T
+
+
+_I_UVW = np.array([MEAS_INDEX[n] for n in ("u", "v", "w")], dtype=np.int64)
+_I_NU6 = np.array([MEAS_INDEX[n] for n in NU_NAMES], dtype=np.int64)
+_I_ANG = np.array([MEAS_INDEX[n] for n in ("phi", "theta", "psi")], dtype=np.int64)
+
+
+def current_switch_rule(c: np.ndarray, P: np.ndarray, active: bool, threshold: float, significance: float) -> bool:
+    """``enabled = "auto"``: on once |ĉ| exceeds ``threshold`` and ĉ differs from zero by
+    ``significance`` of its own std (Mahalanobis distance √(ĉᵀ P⁻¹ ĉ): a component not yet
+    observed, e.g. the along-track one before the first turn, does not hold the switch back);
+    off again below 0.8 ``threshold`` (hysteresis)."""
+    mag = float(np.hypot(c[0], c[1]))
+    if active:
+        return mag > 0.8 * threshold
+    try:
+        d2 = float(c @ np.linalg.solve(P, c))
+    except np.linalg.LinAlgError:
+        return False
+    return mag > threshold and d2 > significance ** 2
+
+
+class CurrentEstimator:
+    """The horizontal water current in NED, c = (c_N, c_E), estimated through the controller's own model.
+
+    The plant's velocities, and what the DVL measures (bottom track), are over ground, ν = ν_r +
+    R(Θ)ᵀ c; the identified model knows only water-relative motion (it was trained in still
+    water), ν_r(k+1) = f(ν_r(k), …, τ). A copy of the model as identified (not adapted; the
+    *water model*) is fed ν_m − o every sample, o = R(Θ)ᵀ ĉ, whether or not the controller's model
+    is (the switch), with the applied commands. At each fresh DVL reading (k; the previous one at
+    k0, L samples earlier) the innovation of its prediction ν̂(k), free run since k0, is, to first
+    order in the estimate's error,
+
+        ε = ν_m(k) − o_k − ν̂(k) ≈ [R_kᵀ − Φ R_k0ᵀ] c − o_k + Φ o_k0 + (model error),
+
+    Φ = ∂ν̂(k)/∂ν(k0) (u, v, w), the model's own L-step sensitivity (forward differences of its
+    rollout at k0, the command held). So z = ε + o_k − Φ o_k0 = H c + noise with H = (R_kᵀ − Φ
+    R_k0ᵀ) restricted to the ``channels`` × (N, E). Where the corrected velocity lies outside the
+    range the model was trained on (there the model is flat and its prediction meaningless; at the
+    start, before ĉ has converged) the measurement is instead the rule that the vehicle's
+    velocity through the water lies inside that range: z = ν_m − clip(ν_m − o), H = R_kᵀ, variance
+    (half-width)² / 3 (a uniform spread over the range). A Kalman filter on c, a random walk
+    (``drift_m_s`` per ``drift_time_s``), gives ĉ and its covariance; the model-based
+    measurement's variance is estimated on line (EWMA of the residuals, ``noise_time_s``). A
+    body-fixed model error maps into c through H and rotates with the heading in NED: the turns of
+    the path make the current observable apart from it. [approximation: the model's history
+    lags at k0 are not perturbed for Φ, so |Φ| is under-estimated and the steps are smaller than
+    Newton's; the fixed point, mean innovation zero, is unchanged]
+    """
+
+    def __init__(self, settings: CurrentSettings, dt: float, state_lo: np.ndarray, state_hi: np.ndarray):
+        self.settings = settings
+        self.dt = float(dt)
+        self.lo = np.asarray(state_lo, dtype=float)[:3]
+        self.hi = np.asarray(state_hi, dtype=float)[:3]
+        sway = 0.5 * float(self.hi[1] - self.lo[1])
+        self.threshold = float(settings.threshold_m_s if settings.threshold_m_s > 0 else sway)
+        self._rows = np.array([("u", "v", "w").index(c) for c in settings.channels], dtype=np.int64)
+        self._domain_var = (0.5 * (self.hi - self.lo)) ** 2 / 3.0
+        self.model = None
+        self.reset()
+
+    def bind(self, template) -> None:
+        """The water model: a fresh on-line copy of the model as identified (``CoupledIdentifier``)."""
+        from hnfn_auv.ident.identifier import OnlineIdentifier
+
+        self.model = OnlineIdentifier(template.copy())
+
+    def reset(self) -> None:
+        self.c = np.zeros(2)
+        self.P = np.eye(2) * self.settings.prior_m_s ** 2
+        self._mz = np.zeros(self._rows.size)
+        self._wz = 0.0
+        self._gap: float | None = None  # s between the last two DVL readings
+        self._prev: tuple | None = None  # (t0, Φ (3, 3), R0ᵀ (3, 2), o0 (3,)) at the last DVL reading
+        self._pending: tuple | None = None  # this sample's (t, fed ν, aux, fresh, DVL?, Rᵀ, o) until the command is known
+        self.active = self.settings.enabled is True
+        self.switch_ons = 0
+        self.active_samples = 0
+        self.updates = 0
+        self.domain_updates = 0
+        self.o = np.zeros(3)
+        if self.model is not None:
+            self.bind(self.model.model)
+
+    def offset(self) -> np.ndarray:
+        """o (3,): the body-frame current (u, v, w) subtracted from the measured velocities (zeros while off)."""
+        return self.o
+
+    def update(self, y: np.ndarray, fresh: np.ndarray, t: float, aux_index: np.ndarray) -> np.ndarray:
+        """One sample before the controller's model observes it: the filter update (at a fresh DVL
+        reading) and the switch. Returns y (12,) with (u, v, w) water-relative by the estimate."""
+        s = self.settings
+        y = np.asarray(y, dtype=float)
+        fresh = np.asarray(fresh, dtype=np.bool_) if np.shape(fresh) == (12,) else np.ones(12, dtype=np.bool_)
+        ang = y[_I_ANG]
+        Rt = body_from_ned(float(ang[0]), float(ang[1]), float(ang[2]))[:, :2]  # (u, v, w) from (N, E)
+        uvw = y[_I_UVW]
+        dvl = bool(np.all(fresh[_I_UVW])) and bool(np.all(np.isfinite(uvw)))
+        wm = self.model
+        if dvl and self._prev is not None and wm is not None and wm.has_state:
+            t0, Phi, Rt0, o0 = self._prev
+            o_k = Rt @ self.c
+            fed = uvw - o_k
+            rows = self._rows
+            out = (fed < self.lo) | (fed > self.hi)
+            z = (fed - wm.prediction[:3] + o_k - Phi @ o0)[rows]
+            H = (Rt - Phi @ Rt0)[rows]
+            gap = max(float(t) - t0, self.dt)
+            self._gap = gap
+            r = z - H @ self.c
+            a = min(1.0, gap / s.noise_time_s)
+            ok = ~out[rows]
+            # the model-based residuals' variance: bias-corrected EWMA (as if started from the data)
+            self._mz[ok] = (1.0 - a) * self._mz[ok] + a * r[ok] ** 2
+            if ok.any():
+                self._wz = (1.0 - a) * self._wz + a
+            Rz = np.maximum(self._mz / max(self._wz, 1e-12), 1e-8)
+            # outside the model's range: the velocity through the water lies inside it
+            H[~ok] = Rt[rows][~ok]
+            z[~ok] = (uvw - np.clip(fed, self.lo, self.hi))[rows][~ok]
+            r[~ok] = z[~ok] - H[~ok] @ self.c
+            Rz[~ok] = self._domain_var[rows][~ok]
+            self.domain_updates += int((~ok).any())
+            P = self.P + np.eye(2) * (s.drift_m_s ** 2 * gap / s.drift_time_s)
+            S = H @ P @ H.T + np.diag(Rz)
+            K = np.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (S symmetric)
+            self.c = self.c + K @ r
+            self.P = (np.eye(2) - K @ H) @ P
+            self.P = 0.5 * (self.P + self.P.T)
+            self.updates += 1
+        if s.enabled == "auto":
+            was = self.active
+            self.active = current_switch_rule(self.c, self.P, was, self.threshold, s.significance)
+            if self.active and not was:
+                self.switch_ons += 1
+        o_k = Rt @ self.c
+        self.o = o_k if self.active else np.zeros(3)
+        self.active_samples += int(self.active)
+        nu = y[_I_NU6].copy()
+        nu[:3] -= o_k
+        nu[~fresh[_I_NU6]] = np.nan
+        a_m = y[aux_index].copy() if aux_index.size else None
+        if a_m is not None:
+            a_m[~fresh[aux_index]] = np.nan
+        self._pending = (float(t), nu, a_m, dvl, Rt, o_k.copy())
+        y2 = y.copy()
+        y2[_I_UVW] = uvw - self.o
+        return y2
+
+    def set_command(self, tau: np.ndarray) -> None:
+        """The applied command (identifier order): the water model steps with this sample's
+        corrected measurement, and at a DVL reading Φ for the next one is computed."""
+        wm = self.model
+        if wm is None or self._pending is None:
+            return
+        t, nu, a_m, dvl, Rt, o_k = self._pending
+        tau = np.asarray(tau, dtype=float)
+        if dvl:
+            self._prev = (t, self._sensitivity(wm, tau, nu, a_m), Rt, o_k)
+        wm.step(tau, np.where(np.isfinite(nu), nu, np.nan), a_meas=a_m, adapt=False, sensitivity=False)
+        self._pending = None
+
+    def _sensitivity(self, wm, tau, nu, a_m) -> np.ndarray:
+        """Φ (3, 3) = ∂ν̂(k+L)/∂(u, v, w)(k), L the last DVL interval (1 before it is known), by
+        forward differences of the water model's rollout with the command held."""
+        if not wm.has_state:
+            return np.eye(3)
+        L = 1 if self._gap is None else max(1, int(round(self._gap / self.dt)))
+        U = np.tile(tau, (L, 1))
+        base = wm.rollout(U, nu, a_m)[0][-1, :3]
+        Phi = np.empty((3, 3))
+        h = 0.01  # m/s: well inside the model's sway range, far above round-off
+        for j in range(3):
+            nj = nu.copy()
+            nj[j] += h
+            Phi[:, j] = (wm.rollout(U, nj, a_m)[0][-1, :3] - base) / h
+        return Phi
+
+    def stats(self) -> dict[str, Any]:
+        return {"current_switch_ons": self.switch_ons, "current_active_samples": self.active_samples,
+                "current_estimate_ne": [float(self.c[0]), float(self.c[1])],
+                "current_std": math.sqrt(max(float(np.max(np.linalg.eigvalsh(self.P))), 0.0)),
+                "current_threshold": self.threshold, "current_updates": self.updates,
+                "current_domain_updates": self.domain_updates}
+
+
 class ControllerEstimation:
     """What a model-based controller adds for the estimator and the adaptation guard: replace the
     measurement by the estimate before the controller uses it, and gate the identifier's learning.
@@ -458,9 +681,23 @@ class ControllerEstimation:
     only where the guard allows, then leaks and projects its parameters.
     """
 
-    def __init__(self, settings: EstimatorSettings, dt: float, input_range: np.ndarray | None = None):
+    def __init__(self, settings: EstimatorSettings, dt: float, input_range: np.ndarray | None = None,
+                 current: CurrentSettings | None = None, state_domain: tuple[np.ndarray, np.ndarray] | None = None,
+                 fallback: bool = True):
         self.settings = settings
+        #: outside the model's velocity range, plan with the measured velocities held (:meth:`prediction`)
+        self.fallback = bool(fallback)
         self.dt = float(dt)
+        #: the body velocities' range the model was trained on (lo, hi), (6,) each, NU_NAMES order
+        self.state_lo, self.state_hi = (np.full(6, -np.inf), np.full(6, np.inf)) if state_domain is None else state_domain
+        #: the water-current estimate (:class:`CurrentEstimator`), or None when disabled (or the model reads no velocity)
+        self.current = (CurrentEstimator(current, dt, self.state_lo, self.state_hi)
+                        if current is not None and current.enabled is not False and np.all(np.isfinite(self.state_hi[:3])) else None)
+        self._o6 = np.zeros(6)
+        self.outside_domain = 0
+        self.at_domain_limit = 0
+        self.outside = False
+        self.fallback_samples = 0
         self.estimator = ModelStateEstimator(settings, dt, input_range) if settings.enabled else None
         #: ``enabled = "auto"``: the filter always runs (its noise estimates too); its estimate is used
         #: only while ``active`` (switch_rule)
@@ -478,6 +715,14 @@ class ControllerEstimation:
     def reset(self, predictor) -> None:
         if self.estimator is not None:
             self.estimator.reset()
+        if self.current is not None:
+            self.current.bind(predictor.template)
+            self.current.reset()
+        self._o6 = np.zeros(6)
+        self.outside_domain = 0
+        self.at_domain_limit = 0
+        self.outside = False
+        self.fallback_samples = 0
         self.active = self.estimator is not None and not self.auto
         self.active_samples = 0
         self.guard = None
@@ -491,7 +736,7 @@ class ControllerEstimation:
         from hnfn_auv.control.base import Measurement
 
         oid = predictor.online
-        prior = oid.prediction if oid._has_prev else None
+        prior = self.over_ground(oid.prediction) if oid._has_prev else None
         if self.estimator.nd and oid._has_prev:
             self.estimator.set_input_sensitivity(oid.sensitivity())
         est = self.estimator
@@ -510,10 +755,49 @@ class ControllerEstimation:
         self.active_samples += 1
         return Measurement(m.t, y2, f2)
 
+    def water_relative(self, m, predictor):
+        """The measurement the model observes: with the current estimate switched on, the body
+        velocities through the water, ν_m − R(Θ)ᵀ ĉ (:class:`CurrentEstimator`); else ``m``."""
+        cur = self.current
+        if cur is not None:
+            from hnfn_auv.control.base import Measurement
+
+            y2 = cur.update(m.y, m.fresh, m.t, predictor._i_aux)
+            self._o6[:3] = cur.offset()
+            if cur.active:
+                m = Measurement(m.t, y2, m.fresh)
+        nu = np.asarray(m.y, dtype=float)[_I_NU6]
+        self.outside = bool(np.any((nu < self.state_lo) | (nu > self.state_hi)))
+        self.outside_domain += int(self.outside)
+        return m
+
+    def prediction(self, nu_hat: np.ndarray, m) -> np.ndarray:
+        """The body velocities a controller plans with, (H, 6) over ground: the model's rollout
+        (:meth:`over_ground`), or, while the velocities the model observes lie outside the range it
+        was trained on (:attr:`outside`, set by :meth:`water_relative`), the measured velocities held
+        over the horizon — the fallback: there the model's free response is meaningless (its
+        regressors sit at their clip, its predictions at the guard), so the controller runs its own
+        law on a constant-velocity prediction with the last trusted input responses."""
+        if self.outside and self.fallback:
+            self.fallback_samples += 1
+            return np.broadcast_to(np.asarray(m.y, dtype=float)[_I_NU6], nu_hat.shape).copy()
+        return self.over_ground(nu_hat)
+
+    def over_ground(self, nu: np.ndarray) -> np.ndarray:
+        """Body velocities predicted through the water (…, 6) back over ground (the loops' surge is
+        over ground): + R(Θ)ᵀ ĉ, held over a horizon; ``nu`` itself while the current is off."""
+        if self.current is None or not self.current.active:
+            return nu
+        return nu + self._o6
+
     def learn(self, predictor, tau: np.ndarray, cmin: np.ndarray, cmax: np.ndarray) -> None:
         """Feed the identifier the applied command (plus the disturbance estimate, if any)."""
         d = self.disturbance()
         tau_m = tau + d if d.size else tau
+        if self.current is not None:
+            self.current.set_command(tau_m)
+        span = 1e-6 * (cmax - cmin)
+        self.at_domain_limit += int(bool(np.any((tau <= cmin + span) | (tau >= cmax - span))))
         if self.guard is None:
             predictor.learn(tau_m)
             return
@@ -530,4 +814,9 @@ class ControllerEstimation:
             out["estimate_used_samples"] = self.active_samples
         if self.guard is not None:
             out.update({f"adaptation_{k}": v for k, v in self.guard.stats().items()})
+        if self.current is not None:
+            out.update(self.current.stats())
+        out["outside_state_domain_samples"] = self.outside_domain
+        out["fallback_samples"] = self.fallback_samples
+        out["at_command_limit_samples"] = self.at_domain_limit
         return out

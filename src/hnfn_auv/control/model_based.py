@@ -60,7 +60,7 @@ from hnfn_auv.control.base import (
     register_controller_type,
     wrap_pi,
 )
-from hnfn_auv.control.estimation import ControllerEstimation, EstimatorSettings
+from hnfn_auv.control.estimation import ControllerEstimation, CurrentSettings, EstimatorSettings
 from hnfn_auv.control.backbone import BackboneAdaptationSettings
 from hnfn_auv.control.kernels import preview_horizon
 from hnfn_auv.vehicle.sensors import NU_NAMES
@@ -286,15 +286,23 @@ class HNFNPredictor:
         """Per identifier input, the range the model was trained on (the normalised regressor's
         clip range ±x_clip, intersected over the sub-models that read the input at any lag);
         outside it the model is flat in that input."""
+        return self._domain(tuple(self.template.input_names))
+
+    def state_domain(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per body velocity (``NU_NAMES``), the range the model was trained on, as for the inputs
+        (infinite for a velocity no sub-model reads)."""
+        return self._domain(NU_NAMES)
+
+    def _domain(self, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
         m = self.template
-        lo = np.full(self.nu, -np.inf)
-        hi = np.full(self.nu, np.inf)
+        lo = np.full(len(names), -np.inf)
+        hi = np.full(len(names), np.inf)
         for sm, mod in zip(m.submodels, m.models_):
             xo, xs = np.ravel(mod.x_offset_), np.ravel(mod.x_scale_)
             for q, r in enumerate(sm.regressors):
                 base = r.split("@", 1)[0]
-                if base in m.input_names and m.x_clip > 0:
-                    i = m.input_names.index(base)
+                if base in names and m.x_clip > 0:
+                    i = names.index(base)
                     lo[i] = max(lo[i], xo[q] - m.x_clip * abs(xs[q]))
                     hi[i] = min(hi[i], xo[q] + m.x_clip * abs(xs[q]))
         return lo, hi
@@ -456,6 +464,10 @@ class TwoDOFSettings(BaseModel):
                                     "learning step of the model may remove (OnlineIdentifier.step_limit; the paper's guard: 1)")
     estimator: EstimatorSettings = Field(default_factory=EstimatorSettings,
                                          description="state estimate and adaptation guard (control/estimation.py)")
+    current: CurrentSettings = Field(default_factory=CurrentSettings,
+                                     description="water-current estimate: the model fed water-relative velocities (control/estimation.py)")
+    domain_fallback: bool = Field(True, description="outside the velocities the model was trained on, plan with the measured "
+                                  "velocities held instead of the model's free response (ControllerEstimation.prediction)")
     backbone: BackboneAdaptationSettings = Field(default_factory=BackboneAdaptationSettings,
                                                  description="RLS adaptation of the model's backbone (control/backbone.py)")
 
@@ -514,7 +526,8 @@ class _ModelBased:
         #: first command / plan: the middle of the model's input range (its training data), within the limits
         mid = np.where(np.isfinite(dlo) & np.isfinite(dhi), 0.5 * (dlo + dhi), 0.5 * (self.umin + self.umax))
         self.u_start = np.clip(mid, self.cmin, self.cmax)
-        self.estimation = ControllerEstimation(self.settings.estimator, self.dt, self.urange)
+        self.estimation = ControllerEstimation(self.settings.estimator, self.dt, self.urange, self.settings.current,
+                                               self.predictor.state_domain(), self.settings.domain_fallback)
 
     def __setstate__(self, d):  # unpickled: as after reset() (the model as loaded)
         self.__dict__.update(d)
@@ -565,7 +578,7 @@ class _ModelBased:
         L = self.settings.restart_gain
         if L < 1.0:
             if self._zf is not None and self.predictor.online.has_state:
-                w_pred = C @ self.predictor.online.prediction
+                w_pred = C @ self.estimation.over_ground(self.predictor.online.prediction)
                 w0 = w_pred + L * (w0 - w_pred)
                 for l in (1, 2):
                     zp = self._zf[l] + 0.5 * self.dt * (self._wf[l] + w0[l])
@@ -643,7 +656,7 @@ class HNFN2DOF(_ModelBased):
     def step(self, measurement: Measurement, reference: Reference, dt: float) -> np.ndarray:
         pr = self.predictor
         measurement = self.estimation.measurement(measurement, pr)  # the state estimate (raw if disabled)
-        pr.observe(measurement)
+        pr.observe(self.estimation.water_relative(measurement, pr))  # the model: velocities through the water
         mc = self._m
         m = int(mc.max())
         z0, w0, C = self._loops_now(measurement, reference)
@@ -652,6 +665,7 @@ class HNFN2DOF(_ModelBased):
         d = self.estimation.disturbance()
         self._held[:] = tau0 + d if d.size else tau0  # the model is fed command + disturbance estimate
         nu_hat, G = pr.responses(self._held, self._fd_step(tau0), held=True, G=self._G, which=self._which())
+        nu_hat = self.estimation.prediction(nu_hat, measurement)  # over ground; measured, held, outside the model's domain
         G = self._trusted(G, C)
         vec = self._vec
         vec[0], vec[1], vec[3] = z0, w0, tau0

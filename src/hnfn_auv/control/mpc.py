@@ -45,7 +45,7 @@ import scipy.sparse as sp
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from hnfn_auv.control.estimation import EstimatorSettings
+from hnfn_auv.control.estimation import CurrentSettings, EstimatorSettings
 from hnfn_auv.control.backbone import BackboneAdaptationSettings
 from hnfn_auv.control.base import ControllerContext, Measurement, Reference, register_controller_type
 from hnfn_auv.control.model_based import (
@@ -88,6 +88,10 @@ class MPCSettings(BaseModel):
     refresh_all: bool = Field(False, description="recompute the response to every input each sample (default: one input per sample, in turn)")
     estimator: EstimatorSettings = Field(default_factory=EstimatorSettings,
                                          description="state estimate and adaptation guard (control/estimation.py)")
+    current: CurrentSettings = Field(default_factory=CurrentSettings,
+                                     description="water-current estimate: the model fed water-relative velocities (control/estimation.py)")
+    domain_fallback: bool = Field(True, description="outside the velocities the model was trained on, plan with the measured "
+                                  "velocities held instead of the model's free response (ControllerEstimation.prediction)")
     backbone: BackboneAdaptationSettings = Field(default_factory=BackboneAdaptationSettings,
                                                  description="RLS adaptation of the model's backbone (control/backbone.py)")
     eps: float = Field(1e-4, gt=0, description="OSQP eps_abs = eps_rel")
@@ -265,6 +269,7 @@ class HNFNMPC(_ModelBased):
         d = self.estimation.disturbance()  # offset-free: the model is fed plan + disturbance estimate
         tau_in = tau_bar + d if d.size else tau_bar
         nu_bar, G = self.predictor.responses(tau_in, self._fd_step(tau_bar[0]), held=False, G=self._G, which=self._which())
+        nu_bar = self.estimation.prediction(nu_bar, measurement)  # over ground; measured, held, outside the model's domain
         G = self._trusted(G, C)
         W_bar = nu_bar @ C.T  # (H, 3)
         z_bar = integrate_loops(z0, w0, W_bar, wr[:, 0], self.dt)
@@ -305,7 +310,7 @@ class HNFNMPC(_ModelBased):
     def step(self, measurement: Measurement, reference: Reference, dt: float) -> np.ndarray:
         pr = self.predictor
         measurement = self.estimation.measurement(measurement, pr)  # the state estimate (raw if disabled)
-        pr.observe(measurement)
+        pr.observe(self.estimation.water_relative(measurement, pr))  # the model: velocities through the water
         lin = self.linearise(measurement, reference)
         P, q = self.qp(lin)
         H = self.H

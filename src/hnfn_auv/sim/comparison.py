@@ -402,6 +402,8 @@ def fly_task(task: Mapping[str, Any]) -> dict[str, Any]:
     out.update({k: m.get(k) for k in EXTRA_METRICS})
     out.update(condition=task["condition"], seed=int(task["seed"]), scenario_seed=int(sc.seed),
                controller=task["controller"], completed=bool(not res.diverged), message=res.message)
+    if task.get("stats") and hasattr(ctrl, "stats"):  # the controller's own counters (benchmarks)
+        out["stats"] = ctrl.stats()
     if task.get("keep_series"):
         out["series"] = {k: np.asarray(res.columns[k], dtype=float).tolist() for k in SERIES if k in res.columns}
     return out
