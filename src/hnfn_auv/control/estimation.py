@@ -469,6 +469,10 @@ class CurrentSettings(BaseModel):
     drift_time_s: float = Field(600.0, gt=0, description="... over this time (s); [choice: a tidal current's rate of change]")
     prior_m_s: float = Field(0.5, gt=0, description="prior std of each horizontal component (m/s)")
     noise_time_s: float = Field(30.0, gt=0, description="time constant (s) of the innovations' variance estimate")
+    applied: tuple[Literal["u", "v", "w"], ...] = Field(
+        ("v", "w"), min_length=1, description="body velocities fed to the model through the water (the others over ground) "
+        "[choice: not the surge — on the first leg the along-track component is not yet observed, and a vehicle "
+        "holding its ground speed upstream flies faster through the water than the model was trained on]")
     channels: tuple[Literal["u", "v", "w"], ...] = Field(
         ("v",), min_length=1, description="body velocities whose innovations measure the current [choice: sway only; "
         "surge responds to a velocity offset on the time scale of minutes, so its innovation says little about the "
@@ -510,28 +514,24 @@ class CurrentEstimator:
     """The horizontal water current in NED, c = (c_N, c_E), estimated through the controller's own model.
 
     The plant's velocities, and what the DVL measures (bottom track), are over ground, ν = ν_r +
-    R(Θ)ᵀ c; the identified model knows only water-relative motion (it was trained in still
-    water), ν_r(k+1) = f(ν_r(k), …, τ). A copy of the model as identified (not adapted; the
-    *water model*) is fed ν_m − o every sample, o = R(Θ)ᵀ ĉ, whether or not the controller's model
-    is (the switch), with the applied commands. At each fresh DVL reading (k; the previous one at
-    k0, L samples earlier) the innovation of its prediction ν̂(k), free run since k0, is, to first
-    order in the estimate's error,
+    R(Θ)ᵀ c; the identified model knows only motion through still water (it was trained there).
+    A copy of the model as identified (not adapted; the *water model*) simulates the vehicle's
+    sway through the water: every sample it is fed the applied commands, the measured rates
+    (p, q, r: a uniform current does not change them) and the surge corrected by the estimate,
+    u_m − (R(Θ)ᵀ ĉ)_u, while its sway (and heave) run free — never reset by the DVL, whose sway is
+    over ground. At each fresh DVL reading the sway the DVL measures minus the water model's is
+    the current's cross component at this heading plus the model's error,
 
-        ε = ν_m(k) − o_k − ν̂(k) ≈ [R_kᵀ − Φ R_k0ᵀ] c − o_k + Φ o_k0 + (model error),
+        z = v_m − v̂_r = [R(Θ)ᵀ]_v c + e,      [R(Θ)ᵀ]_v ≈ (−sin ψ, cos ψ),
 
-    Φ = ∂ν̂(k)/∂ν(k0) (u, v, w), the model's own L-step sensitivity (forward differences of its
-    rollout at k0, the command held). So z = ε + o_k − Φ o_k0 = H c + noise with H = (R_kᵀ − Φ
-    R_k0ᵀ) restricted to the ``channels`` × (N, E). Where the corrected velocity lies outside the
-    range the model was trained on (there the model is flat and its prediction meaningless; at the
-    start, before ĉ has converged) the measurement is instead the rule that the vehicle's
-    velocity through the water lies inside that range: z = ν_m − clip(ν_m − o), H = R_kᵀ, variance
-    (half-width)² / 3 (a uniform spread over the range). A Kalman filter on c, a random walk
-    (``drift_m_s`` per ``drift_time_s``), gives ĉ and its covariance; the model-based
-    measurement's variance is estimated on line (EWMA of the residuals, ``noise_time_s``). A
-    body-fixed model error maps into c through H and rotates with the heading in NED: the turns of
-    the path make the current observable apart from it. [approximation: the model's history
-    lags at k0 are not perturbed for Φ, so |Φ| is under-estimated and the steps are smaller than
-    Newton's; the fixed point, mean innovation zero, is unchanged]
+    a linear measurement of c whose direction turns with the heading: the path's turns make both
+    components observable, and a body-fixed error of the model's sway maps into c with a
+    direction that turns too, so it averages out over the legs. A Kalman filter on c, a random
+    walk (``drift_m_s`` per ``drift_time_s``), gives ĉ and its covariance; the measurement's
+    variance is estimated on line (bias-corrected EWMA of the residuals, ``noise_time_s``; floor:
+    the variance of a uniform spread over the trained sway range). [choice: sway only — surge responds to
+    thrust on the time scale of minutes and its model error is as large as the current; the
+    vehicle's own sway through the water is small and well identified]
     """
 
     def __init__(self, settings: CurrentSettings, dt: float, state_lo: np.ndarray, state_hi: np.ndarray):
@@ -542,7 +542,12 @@ class CurrentEstimator:
         sway = 0.5 * float(self.hi[1] - self.lo[1])
         self.threshold = float(settings.threshold_m_s if settings.threshold_m_s > 0 else sway)
         self._rows = np.array([("u", "v", "w").index(c) for c in settings.channels], dtype=np.int64)
-        self._domain_var = (0.5 * (self.hi - self.lo)) ** 2 / 3.0
+        self._applied = np.array([n in settings.applied for n in ("u", "v", "w")], dtype=float)
+        #: floor of the residuals' variance: the variance of a uniform spread over the trained range
+        #: [choice: the model's sway error is taken as no smaller than the sway it was trained on;
+        #: a smaller floor let the filter read the along-track component from the few degrees of
+        #: heading wander on a straight leg (0.21 m/s in still water, measured)]
+        self._r_floor = (0.5 * (self.hi - self.lo)) ** 2 / 3.0
         self.model = None
         self.reset()
 
@@ -557,14 +562,13 @@ class CurrentEstimator:
         self.P = np.eye(2) * self.settings.prior_m_s ** 2
         self._mz = np.zeros(self._rows.size)
         self._wz = 0.0
-        self._gap: float | None = None  # s between the last two DVL readings
-        self._prev: tuple | None = None  # (t0, Φ (3, 3), R0ᵀ (3, 2), o0 (3,)) at the last DVL reading
-        self._pending: tuple | None = None  # this sample's (t, fed ν, aux, fresh, DVL?, Rᵀ, o) until the command is known
+        self._t_last: float | None = None  # time of the last DVL reading
+        self._pending: tuple | None = None  # this sample's water-model inputs until the command is known
+        self._started = False
         self.active = self.settings.enabled is True
         self.switch_ons = 0
         self.active_samples = 0
         self.updates = 0
-        self.domain_updates = 0
         self.o = np.zeros(3)
         if self.model is not None:
             self.bind(self.model.model)
@@ -575,7 +579,7 @@ class CurrentEstimator:
 
     def update(self, y: np.ndarray, fresh: np.ndarray, t: float, aux_index: np.ndarray) -> np.ndarray:
         """One sample before the controller's model observes it: the filter update (at a fresh DVL
-        reading) and the switch. Returns y (12,) with (u, v, w) water-relative by the estimate."""
+        reading) and the switch. Returns y (12,) with (u, v, w) water-relative by the estimate while on."""
         s = self.settings
         y = np.asarray(y, dtype=float)
         fresh = np.asarray(fresh, dtype=np.bool_) if np.shape(fresh) == (12,) else np.ones(12, dtype=np.bool_)
@@ -584,91 +588,64 @@ class CurrentEstimator:
         uvw = y[_I_UVW]
         dvl = bool(np.all(fresh[_I_UVW])) and bool(np.all(np.isfinite(uvw)))
         wm = self.model
-        if dvl and self._prev is not None and wm is not None and wm.has_state:
-            t0, Phi, Rt0, o0 = self._prev
-            o_k = Rt @ self.c
-            fed = uvw - o_k
+        if dvl and wm is not None and wm.has_state:
             rows = self._rows
-            out = (fed < self.lo) | (fed > self.hi)
-            z = (fed - wm.prediction[:3] + o_k - Phi @ o0)[rows]
-            H = (Rt - Phi @ Rt0)[rows]
-            gap = max(float(t) - t0, self.dt)
-            self._gap = gap
-            r = z - H @ self.c
+            gap = self.dt if self._t_last is None else max(float(t) - self._t_last, self.dt)
+            H = Rt[rows]
+            r = (uvw - wm.prediction[:3])[rows] - H @ self.c
             a = min(1.0, gap / s.noise_time_s)
-            ok = ~out[rows]
-            # the model-based residuals' variance: bias-corrected EWMA (as if started from the data)
-            self._mz[ok] = (1.0 - a) * self._mz[ok] + a * r[ok] ** 2
-            if ok.any():
-                self._wz = (1.0 - a) * self._wz + a
-            Rz = np.maximum(self._mz / max(self._wz, 1e-12), 1e-8)
-            # outside the model's range: the velocity through the water lies inside it
-            H[~ok] = Rt[rows][~ok]
-            z[~ok] = (uvw - np.clip(fed, self.lo, self.hi))[rows][~ok]
-            r[~ok] = z[~ok] - H[~ok] @ self.c
-            Rz[~ok] = self._domain_var[rows][~ok]
-            self.domain_updates += int((~ok).any())
+            self._mz = (1.0 - a) * self._mz + a * r * r
+            self._wz = (1.0 - a) * self._wz + a
+            Rz = np.maximum(self._mz / self._wz, self._r_floor[rows])
             P = self.P + np.eye(2) * (s.drift_m_s ** 2 * gap / s.drift_time_s)
             S = H @ P @ H.T + np.diag(Rz)
             K = np.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (S symmetric)
             self.c = self.c + K @ r
-            self.P = (np.eye(2) - K @ H) @ P
-            self.P = 0.5 * (self.P + self.P.T)
+            P = (np.eye(2) - K @ H) @ P
+            self.P = 0.5 * (P + P.T)
             self.updates += 1
+        if dvl:
+            self._t_last = float(t)
         if s.enabled == "auto":
             was = self.active
             self.active = current_switch_rule(self.c, self.P, was, self.threshold, s.significance)
             if self.active and not was:
                 self.switch_ons += 1
         o_k = Rt @ self.c
-        self.o = o_k if self.active else np.zeros(3)
+        self.o = o_k * self._applied if self.active else np.zeros(3)
         self.active_samples += int(self.active)
+        # the water model's inputs: rates as measured, surge corrected, sway and heave its own
         nu = y[_I_NU6].copy()
-        nu[:3] -= o_k
+        nu[0] -= o_k[0]
+        nu[1:3] = np.nan
         nu[~fresh[_I_NU6]] = np.nan
         a_m = y[aux_index].copy() if aux_index.size else None
         if a_m is not None:
             a_m[~fresh[aux_index]] = np.nan
-        self._pending = (float(t), nu, a_m, dvl, Rt, o_k.copy())
+        if wm is not None and not self._started and np.all(np.isfinite(y[_I_NU6])):
+            # the water model starts from the measurement, its sway and heave at rest (the prior)
+            y0 = y[_I_NU6].copy()
+            y0[1:3] = 0.0
+            wm.reset(y0, y[aux_index] if aux_index.size and np.all(np.isfinite(y[aux_index])) else None)
+            self._started = True
+        self._pending = (nu, a_m)
         y2 = y.copy()
         y2[_I_UVW] = uvw - self.o
         return y2
 
     def set_command(self, tau: np.ndarray) -> None:
-        """The applied command (identifier order): the water model steps with this sample's
-        corrected measurement, and at a DVL reading Φ for the next one is computed."""
-        wm = self.model
-        if wm is None or self._pending is None:
+        """The applied command (identifier order): the water model steps with this sample's inputs."""
+        if self.model is None or self._pending is None:
             return
-        t, nu, a_m, dvl, Rt, o_k = self._pending
-        tau = np.asarray(tau, dtype=float)
-        if dvl:
-            self._prev = (t, self._sensitivity(wm, tau, nu, a_m), Rt, o_k)
-        wm.step(tau, np.where(np.isfinite(nu), nu, np.nan), a_meas=a_m, adapt=False, sensitivity=False)
+        nu, a_m = self._pending
+        self.model.step(np.asarray(tau, dtype=float), nu, a_meas=a_m, adapt=False, sensitivity=False)
         self._pending = None
-
-    def _sensitivity(self, wm, tau, nu, a_m) -> np.ndarray:
-        """Φ (3, 3) = ∂ν̂(k+L)/∂(u, v, w)(k), L the last DVL interval (1 before it is known), by
-        forward differences of the water model's rollout with the command held."""
-        if not wm.has_state:
-            return np.eye(3)
-        L = 1 if self._gap is None else max(1, int(round(self._gap / self.dt)))
-        U = np.tile(tau, (L, 1))
-        base = wm.rollout(U, nu, a_m)[0][-1, :3]
-        Phi = np.empty((3, 3))
-        h = 0.01  # m/s: well inside the model's sway range, far above round-off
-        for j in range(3):
-            nj = nu.copy()
-            nj[j] += h
-            Phi[:, j] = (wm.rollout(U, nj, a_m)[0][-1, :3] - base) / h
-        return Phi
 
     def stats(self) -> dict[str, Any]:
         return {"current_switch_ons": self.switch_ons, "current_active_samples": self.active_samples,
                 "current_estimate_ne": [float(self.c[0]), float(self.c[1])],
                 "current_std": math.sqrt(max(float(np.max(np.linalg.eigvalsh(self.P))), 0.0)),
-                "current_threshold": self.threshold, "current_updates": self.updates,
-                "current_domain_updates": self.domain_updates}
+                "current_threshold": self.threshold, "current_updates": self.updates}
 
 
 class ControllerEstimation:
