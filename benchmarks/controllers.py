@@ -221,6 +221,9 @@ def main() -> None:
         # the same without the state estimate and adaptation guard (control/estimation.py)
         "mpc_raw": build_hnfn_mpc(ident, ctx, {**mpc_settings, "estimator": {"enabled": False, "guard_adaptation": False}}),
         "2dof_raw": build_hnfn_2dof(ident, ctx, {"estimator": {"enabled": False, "guard_adaptation": False}}),
+        # without the water-current estimate (control/estimation.py: CurrentEstimator, on by default as "auto")
+        "mpc_nocur": build_hnfn_mpc(ident, ctx, {**mpc_settings, "current": {"enabled": False}}),
+        "2dof_nocur": build_hnfn_2dof(ident, ctx, {"current": {"enabled": False}}),
         # with the backbone adaptation (control/backbone.py, an option)
         "mpc_bb": build_hnfn_mpc(ident, ctx, {**mpc_settings, "backbone": {"enabled": True}}),
         "2dof_bb": build_hnfn_2dof(ident, ctx, {"backbone": {"enabled": True}}),
