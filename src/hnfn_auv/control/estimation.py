@@ -744,14 +744,18 @@ class ControllerEstimation:
             if cur.active:
                 m = Measurement(m.t, y2, m.fresh)
         nu = np.asarray(m.y, dtype=float)[_I_NU6]
-        self.outside = bool(np.any((nu < self.state_lo) | (nu > self.state_hi)))
+        # outside by more than 3 std of the measurement noise (the on-line estimate): a noisy
+        # reading near the edge is not a state outside the range
+        margin = 3.0 * self.estimator.noise_std[:6] if self.estimator is not None else 0.0
+        self.outside = bool(np.any((nu < self.state_lo - margin) | (nu > self.state_hi + margin)))
         self.outside_domain += int(self.outside)
         return m
 
     def prediction(self, nu_hat: np.ndarray, m) -> np.ndarray:
         """The body velocities a controller plans with, (H, 6) over ground: the model's rollout
         (:meth:`over_ground`), or, while the velocities the model observes lie outside the range it
-        was trained on (:attr:`outside`, set by :meth:`water_relative`), the measured velocities held
+        was trained on by more than 3 std of their measurement noise (:attr:`outside`, set by
+        :meth:`water_relative`), the measured velocities held
         over the horizon — the fallback: there the model's free response is meaningless (its
         regressors sit at their clip, its predictions at the guard), so the controller runs its own
         law on a constant-velocity prediction with the last trusted input responses."""
