@@ -113,3 +113,28 @@ def test_fallback_plans_with_the_measured_velocities_outside_the_model_domain():
     held = est.prediction(nu_model, m_out)
     np.testing.assert_array_equal(held, np.tile(y2[6:12], (5, 1)))
     assert ctl.stats()["fallback_samples"] == 1
+
+
+def test_the_compiled_step_rotates_the_current_into_body_axes():
+    """The kernel's body-frame current R(Θ)ᵀ c (what the model's velocities are corrected by)
+    equals the rotation written out with numpy, at a pitched, rolled, turned attitude, and a
+    sample without a fresh DVL reading leaves the estimate unchanged."""
+    from hnfn_auv.control.estimation import _I_ANG, _I_NU6, _I_UVW, body_from_ned, current_filter_step
+
+    y = np.zeros(12)
+    ang = (0.2, -0.3, 2.5)
+    for n, a in zip(("phi", "theta", "psi"), ang):
+        y[MEAS_NAMES.index(n)] = a
+    fresh = np.zeros(12, dtype=bool)
+    c = np.array([0.12, -0.27])
+    P = np.eye(2) * 0.01
+    o_k, nu_w = np.zeros(3), np.zeros(6)
+    up = current_filter_step(y, fresh, 1.0, np.zeros(6), True, _I_ANG, _I_UVW, _I_NU6, np.array([1]), c, P, np.zeros(1),
+                             np.zeros(3), 1e-5, 30.0, 0.1, np.full(3, 1e-4), o_k, nu_w)
+    assert up == 0
+    np.testing.assert_allclose(c, [0.12, -0.27])
+    expected = body_from_ned(*ang)[:, :2] @ c
+    np.testing.assert_allclose(o_k, expected, rtol=0, atol=1e-15)
+    # and R(Θ)ᵀ is the inverse of the body-to-NED rotation: a body vector goes back to (N, E)
+    R = body_from_ned(*ang).T
+    np.testing.assert_allclose(R @ body_from_ned(*ang), np.eye(3), atol=1e-12)

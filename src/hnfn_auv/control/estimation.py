@@ -500,14 +500,77 @@ def current_switch_rule(c: np.ndarray, P: np.ndarray, active: bool, threshold: f
     ``significance`` of its own std (Mahalanobis distance √(ĉᵀ P⁻¹ ĉ): a component not yet
     observed, e.g. the along-track one before the first turn, does not hold the switch back);
     off again below 0.8 ``threshold`` (hysteresis)."""
-    mag = float(np.hypot(c[0], c[1]))
+    mag = math.hypot(float(c[0]), float(c[1]))
     if active:
         return mag > 0.8 * threshold
+    if mag <= threshold:
+        return False
     try:
         d2 = float(c @ np.linalg.solve(P, c))
     except np.linalg.LinAlgError:
         return False
-    return mag > threshold and d2 > significance ** 2
+    return d2 > significance ** 2
+
+
+@njit(cache=True)
+def current_filter_step(y, fresh, t, pred, has_pred, iang, iuvw, inu, rows, c, P, mz, st, q_rate, noise_time, dt, r_floor,
+                        o_k, nu_w):
+    """One sample of :class:`CurrentEstimator` in place: at a fresh DVL reading (``fresh`` at
+    ``iuvw``) with a water-model prediction ``pred`` (6,), the Kalman update of c (2,), P (2, 2)
+    from the sway (``rows`` of u, v, w) measurement z = ν_m − ν̂_r, H = [R(Θ)ᵀ]_rows, the residuals'
+    variance a bias-corrected EWMA (``mz``, weight ``st[0]``; floor ``r_floor``); ``st[1]`` the
+    time of the last reading, ``st[2]`` whether there was one. Fills ``o_k`` (3,) = R(Θ)ᵀ c and the
+    water model's inputs ``nu_w`` (6,): measured where fresh, the surge corrected by ``o_k``, sway
+    and heave NaN (its own). Returns 1 when the filter updated."""
+    cf, sf = math.cos(y[iang[0]]), math.sin(y[iang[0]])
+    ct, stt = math.cos(y[iang[1]]), math.sin(y[iang[1]])
+    cp, sp = math.cos(y[iang[2]]), math.sin(y[iang[2]])
+    Rt = np.empty((3, 2))  # body (u, v, w) from NED (N, E)
+    Rt[0, 0], Rt[0, 1] = cp * ct, sp * ct
+    Rt[1, 0], Rt[1, 1] = -sp * cf + cp * stt * sf, cp * cf + sf * stt * sp
+    Rt[2, 0], Rt[2, 1] = sp * sf + cp * cf * stt, -cp * sf + stt * sp * cf
+    dvl = True
+    for j in range(3):
+        if not fresh[iuvw[j]] or not np.isfinite(y[iuvw[j]]):
+            dvl = False
+    updated = 0
+    if dvl and has_pred:
+        gap = dt if st[2] == 0.0 else max(t - st[1], dt)
+        nr = rows.shape[0]
+        H = np.empty((nr, 2))
+        r = np.empty(nr)
+        a = min(1.0, gap / noise_time)
+        st[0] = (1.0 - a) * st[0] + a
+        for i in range(nr):
+            j = rows[i]
+            H[i, 0], H[i, 1] = Rt[j, 0], Rt[j, 1]
+            r[i] = y[iuvw[j]] - pred[j] - (H[i, 0] * c[0] + H[i, 1] * c[1])
+            mz[i] = (1.0 - a) * mz[i] + a * r[i] * r[i]
+        q = q_rate * gap
+        Pm = P.copy()
+        Pm[0, 0] += q
+        Pm[1, 1] += q
+        HP = H @ Pm
+        S = HP @ H.T
+        for i in range(nr):
+            S[i, i] += max(mz[i] / st[0], r_floor[rows[i]])
+        K = np.linalg.solve(S, HP).T  # P Hᵀ S⁻¹ (S symmetric)
+        c += K @ r
+        Pn = Pm - K @ HP
+        P[0, 0], P[1, 1] = Pn[0, 0], Pn[1, 1]
+        P[0, 1] = P[1, 0] = 0.5 * (Pn[0, 1] + Pn[1, 0])
+        updated = 1
+    if dvl:
+        st[1] = t
+        st[2] = 1.0
+    for j in range(3):
+        o_k[j] = Rt[j, 0] * c[0] + Rt[j, 1] * c[1]
+    for j in range(6):
+        nu_w[j] = y[inu[j]] if fresh[inu[j]] else np.nan
+    nu_w[0] -= o_k[0]
+    nu_w[1] = np.nan
+    nu_w[2] = np.nan
+    return updated
 
 
 class CurrentEstimator:
@@ -543,6 +606,10 @@ class CurrentEstimator:
         self.threshold = float(settings.threshold_m_s if settings.threshold_m_s > 0 else sway)
         self._rows = np.array([("u", "v", "w").index(c) for c in settings.channels], dtype=np.int64)
         self._applied = np.array([n in settings.applied for n in ("u", "v", "w")], dtype=float)
+        self._q_rate = settings.drift_m_s ** 2 / settings.drift_time_s  # random walk's variance per second
+        self._all_fresh = np.ones(12, dtype=np.bool_)
+        self._nan6 = np.full(6, np.nan)
+        self._zero3 = np.zeros(3)
         #: floor of the residuals' variance: the variance of a uniform spread over the trained range
         #: [choice: the model's sway error is taken as no smaller than the sway it was trained on;
         #: a smaller floor let the filter read the along-track component from the few degrees of
@@ -561,8 +628,9 @@ class CurrentEstimator:
         self.c = np.zeros(2)
         self.P = np.eye(2) * self.settings.prior_m_s ** 2
         self._mz = np.zeros(self._rows.size)
-        self._wz = 0.0
-        self._t_last: float | None = None  # time of the last DVL reading
+        self._st = np.zeros(3)  # the residual EWMA's weight, the last DVL reading's time, whether there was one
+        self._o_k = np.zeros(3)
+        self._nu_w = np.zeros(6)
         self._pending: tuple | None = None  # this sample's water-model inputs until the command is known
         self._started = False
         self.active = self.settings.enabled is True
@@ -579,58 +647,39 @@ class CurrentEstimator:
 
     def update(self, y: np.ndarray, fresh: np.ndarray, t: float, aux_index: np.ndarray) -> np.ndarray:
         """One sample before the controller's model observes it: the filter update (at a fresh DVL
-        reading) and the switch. Returns y (12,) with (u, v, w) water-relative by the estimate while on."""
+        reading, compiled :func:`current_filter_step`) and the switch. Returns y (12,) with the
+        ``applied`` velocities water-relative by the estimate while on (``y`` itself while off)."""
         s = self.settings
         y = np.asarray(y, dtype=float)
-        fresh = np.asarray(fresh, dtype=np.bool_) if np.shape(fresh) == (12,) else np.ones(12, dtype=np.bool_)
-        ang = y[_I_ANG]
-        Rt = body_from_ned(float(ang[0]), float(ang[1]), float(ang[2]))[:, :2]  # (u, v, w) from (N, E)
-        uvw = y[_I_UVW]
-        dvl = bool(np.all(fresh[_I_UVW])) and bool(np.all(np.isfinite(uvw)))
+        fresh = np.asarray(fresh, dtype=np.bool_) if np.shape(fresh) == (12,) else self._all_fresh
         wm = self.model
-        if dvl and wm is not None and wm.has_state:
-            rows = self._rows
-            gap = self.dt if self._t_last is None else max(float(t) - self._t_last, self.dt)
-            H = Rt[rows]
-            r = (uvw - wm.prediction[:3])[rows] - H @ self.c
-            a = min(1.0, gap / s.noise_time_s)
-            self._mz = (1.0 - a) * self._mz + a * r * r
-            self._wz = (1.0 - a) * self._wz + a
-            Rz = np.maximum(self._mz / self._wz, self._r_floor[rows])
-            P = self.P + np.eye(2) * (s.drift_m_s ** 2 * gap / s.drift_time_s)
-            S = H @ P @ H.T + np.diag(Rz)
-            K = np.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (S symmetric)
-            self.c = self.c + K @ r
-            P = (np.eye(2) - K @ H) @ P
-            self.P = 0.5 * (P + P.T)
-            self.updates += 1
-        if dvl:
-            self._t_last = float(t)
+        has = wm is not None and wm.has_state
+        pred = wm.prediction if has else self._nan6
+        self.updates += current_filter_step(y, fresh, float(t), pred, has, _I_ANG, _I_UVW, _I_NU6, self._rows, self.c, self.P,
+                                            self._mz, self._st, self._q_rate, s.noise_time_s, self.dt, self._r_floor,
+                                            self._o_k, self._nu_w)
         if s.enabled == "auto":
             was = self.active
             self.active = current_switch_rule(self.c, self.P, was, self.threshold, s.significance)
             if self.active and not was:
                 self.switch_ons += 1
-        o_k = Rt @ self.c
-        self.o = o_k * self._applied if self.active else np.zeros(3)
-        self.active_samples += int(self.active)
-        # the water model's inputs: rates as measured, surge corrected, sway and heave its own
-        nu = y[_I_NU6].copy()
-        nu[0] -= o_k[0]
-        nu[1:3] = np.nan
-        nu[~fresh[_I_NU6]] = np.nan
-        a_m = y[aux_index].copy() if aux_index.size else None
-        if a_m is not None:
-            a_m[~fresh[aux_index]] = np.nan
         if wm is not None and not self._started and np.all(np.isfinite(y[_I_NU6])):
             # the water model starts from the measurement, its sway and heave at rest (the prior)
             y0 = y[_I_NU6].copy()
             y0[1:3] = 0.0
             wm.reset(y0, y[aux_index] if aux_index.size and np.all(np.isfinite(y[aux_index])) else None)
             self._started = True
-        self._pending = (nu, a_m)
+        a_m = None
+        if aux_index.size:
+            a_m = np.where(fresh[aux_index], y[aux_index], np.nan)
+        self._pending = (self._nu_w.copy(), a_m)
+        if not self.active:
+            self.o = self._zero3
+            return y
+        self.active_samples += 1
+        self.o = self._o_k * self._applied
         y2 = y.copy()
-        y2[_I_UVW] = uvw - self.o
+        y2[_I_UVW] -= self.o
         return y2
 
     def set_command(self, tau: np.ndarray) -> None:
