@@ -42,6 +42,14 @@ behave as without the estimator); with noisy sensors the estimate leans on the m
 - *freeze on saturation*: no adaptation while a command is at its limit (measured: it keeps the
   MPC's model from adapting into a sign-reversed effectiveness in the strong current,
   docs/control.md).
+
+**Water current** (:class:`CurrentEstimator`, ``[current]``): the DVL measures velocity over
+ground, the model knows velocity through still water. A Kalman filter on the NED current reads
+the over-ground sway against a free-running copy of the model; while the estimate is significant
+(:func:`current_switch_rule`) the controller's model observes sway and heave through the water.
+**Fallback** (:meth:`ControllerEstimation.prediction`): outside the velocities the model was
+trained on, the controllers plan with the measured velocities held (docs/control.md, "Model-based
+control in a strong current").
 """
 
 from __future__ import annotations
