@@ -621,7 +621,8 @@ class CurrentEstimator:
         #: floor of the residuals' variance: the variance of a uniform spread over the trained range
         #: [choice: the model's sway error is taken as no smaller than the sway it was trained on;
         #: a smaller floor let the filter read the along-track component from the few degrees of
-        #: heading wander on a straight leg (0.21 m/s in still water, measured)]
+        #: heading wander on a straight leg (a floor of (a tenth of the half-width)²: |ĉ| up to 0.32 m/s
+        #: in still water and a switch-on, on the replayed nominal log of tests/test_current_estimate.py)]
         self._r_floor = (0.5 * (self.hi - self.lo)) ** 2 / 3.0
         self.model = None
         self.reset()
