@@ -133,14 +133,17 @@ class ARXModel:
         self.n_inputs_ = U.shape[1]
         return self
 
-    def simulate(self, Y: np.ndarray, U: np.ndarray, mode: str = "free_run", n_s: int | Sequence[int] = 1) -> np.ndarray:
-        """Predictions ŷ(k) (n, ny) in ``mode`` (NaN where not predicted: the first samples)."""
+    def simulate(self, Y: np.ndarray, U: np.ndarray, mode: str = "free_run", n_s: int | Sequence[int] = 1,
+                 n_initial: int | None = None) -> np.ndarray:
+        """Predictions ŷ(k) (n, ny) in ``mode`` (NaN where not predicted: the first samples). In free
+        run the first max(na, nb) samples are measured, or ``n_initial`` if more (a common start
+        for models of different orders)."""
         if self.theta_ is None:
             raise RuntimeError("ARXModel: call fit() first")
         Y, U = _as2d(Y, "Y"), _as2d(U, "U")
         if Y.shape[1] != self.n_outputs_ or U.shape[1] != self.n_inputs_:
             raise ValueError(f"ARX simulate: expected {self.n_outputs_} outputs and {self.n_inputs_} inputs, got {Y.shape[1]} and {U.shape[1]}")
-        mask = feedback_mask(Y, mode, n_s, n_initial=max(self.na, self.nb))
+        mask = feedback_mask(Y, mode, n_s, n_initial=max(self.na, self.nb, int(n_initial or 0)))
         out = np.empty_like(Y)
         arx_simulate_kernel(self.theta_, Y, np.ascontiguousarray(U), mask, self.na, self.nb, out)
         return out

@@ -48,6 +48,7 @@ __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_MIN_PIECE", "blocked_fo
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after simulation-error training [choice: speed budget]
 CV_WINDOWS: tuple = (10, 40)  # that training: windows of these lengths on each fold's training records
+CV_REFIT = False         # the model returned: the chosen structure refitted on sets 1 + 2 (True) or the last fold's set-1 fit
 CV_MIN_PIECE = 20        # a training piece or held block shorter than this (samples) is not used
 
 
@@ -71,6 +72,19 @@ def blocked_folds(n1s: Sequence[int], n2s: Sequence[int], k: int = CV_FOLDS) -> 
     return [f for f in folds if f["train"] and f["held"]]
 
 
+def _within_one_se(fold_scores: dict) -> list:
+    """The keys whose per-fold scores differ from the best key's (lowest mean) by a paired mean
+    within one standard error of that difference (the 1-SE rule; the best key is always in)."""
+    b = min(fold_scores, key=lambda k: float(np.mean(fold_scores[k])))
+    out = []
+    for k, s in fold_scores.items():
+        d = np.asarray(s) - np.asarray(fold_scores[b])
+        se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
+        if float(np.mean(d)) <= se + 1e-15:
+            out.append(k)
+    return out
+
+
 @dataclass
 class _Lag:
     """The fold models of one lag: per fold the fitted backbone model and its residual options."""
@@ -80,17 +94,18 @@ class _Lag:
     n_opt: list = field(default_factory=list)  # per sub-model, options available in every fold
 
 
-def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, progress=None, folds: int = CV_FOLDS):
+def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, progress=None, folds: int = CV_FOLDS,
+              refit: bool | None = None):
     """Choose the structure of the backbone family by blocked cross-validation (module docstring).
 
     ``factory(n)`` makes an unfitted backbone-family identifier of lag n; ``U1, Y1, U2, Y2`` are
     lists of records, ``U1[r]``/``U2[r]`` the contiguous set-1 / set-2 parts of record r.
     Returns ``(model, tried)``: the chosen structure fitted on set 1 (the last fold) and the CV
     record of every candidate."""
-    from hnfn_auv.ident.arx import ARXModel
     from hnfn_auv.ident.simerror import supports, train_simulation_error
 
     say = progress or (lambda msg: None)
+    refit = CV_REFIT if refit is None else bool(refit)
     U1, Y1, U2, Y2 = (list(x) if isinstance(x, (list, tuple)) else [x] for x in (U1, Y1, U2, Y2))
     Ue = [np.vstack([a, b]) for a, b in zip(U1, U2)]
     Ye = [np.vstack([a, b]) for a, b in zip(Y1, Y2)]
@@ -100,7 +115,6 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     K = len(fl)
     sd = np.nanstd(np.vstack(Ye), axis=0)
     sd[~(sd > 0)] = 1.0
-    arx = ARXModel.select(Y1, U1, Y2, U2)
 
     def pieces(m, spec):
         return m._records([Ue[r][a:b] for r, a, b in spec], [Ye[r][a:b] for r, a, b in spec], None)
@@ -124,6 +138,8 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         fitted[key] = lg
     if not fitted:
         raise ValueError("blocked cross-validation: no lag could be fitted in every fold")
+    # the common start of every held block: the first `start` samples measured, scored after them
+    start = max(int(k) for k in fitted)
     held = {key: [pieces(lg.models[i], f["held"]) for i, f in enumerate(fl)] for key, lg in fitted.items()}
 
     def apply(m, opts, combo):
@@ -145,7 +161,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
                     train_simulation_error(m, pieces(m, fl[i]["train"]), w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
                 m._pack()
                 out.append(m)
-            E[i] = m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd)
+            E[i] = m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd, n_initial=start)
         return E, out
 
     def summary(E):
@@ -163,11 +179,16 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
                 last_trained[(key, combo)] = ms[-1]
         return pool[(key, combo, trained)]
 
-    # 2. the reference: ARX of the order ARXModel.select picks = the pure backbone of that lag
-    ref_key = arx.na if arx.na in fitted else min(fitted, key=lambda k: abs(int(k) - arx.na))
-    n_sub = len(fitted[ref_key].models[0].submodels)
+    # 2. the reference and the ARX baseline: ARX(n, n) = the pure backbone of lag n, n chosen by the
+    # same CV score and the same 1-SE rule toward fewer parameters (the lowest lag within it)
+    n_sub = len(next(iter(fitted.values())).models[0].submodels)
     zero = (0,) * n_sub
-    ref = summary(add(ref_key, zero))[2]
+    arx_rows = {k: summary(add(k, zero)) for k in fitted}
+    arx_ok = [k for k in fitted if np.all(np.isfinite(pool[(k, zero, False)]))]
+    if not arx_ok:
+        raise ValueError("blocked cross-validation: no ARX order gave a finite free run on every held block")
+    ref_key = min(_within_one_se({k: arx_rows[k][1] for k in arx_ok}), key=lambda k: (int(k), arx_rows[k][0]))
+    ref = arx_rows[ref_key][2]
     bound = ref * (1.0 + SELECTION_TOLERANCE) + 1e-15
 
     def admissible(E):
@@ -213,12 +234,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     rows = {k: summary(E) for k, E in pool.items()}
     ok = [k for k in pool if admissible(pool[k])]
     b = min(ok, key=lambda k: rows[k][0])
-    within = []
-    for k in ok:
-        d = rows[k][1] - rows[b][1]
-        se = float(np.std(d, ddof=1) / np.sqrt(K)) if K > 1 else 0.0
-        if float(np.mean(d)) <= se + 1e-15:
-            within.append(k)
+    within = _within_one_se({k: rows[k][1] for k in ok})
     chosen = min(within, key=lambda k: (n_params(k[0], k[1]), rows[k][0]))
 
     def label(k):
@@ -228,7 +244,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         return f"lag {key} [{parts}]" + (" +simulation-error" if trained else "")
 
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
-                        "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
+                        "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
 
     # 6. the model of the last fold (fit on set 1, exactly), with the chosen structure
     key, combo, trained = chosen
@@ -237,6 +253,19 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     apply(model, lg.options[-1], combo)
     if trained:
         model = last_trained[(key, combo)]
+    if refit:  # the chosen structure refitted on the whole estimation record of every experiment
+        say(f"lag {key}: the chosen structure refitted on the whole estimation record")
+        m = factory(key)
+        recs = m._records(Ue, Ye, None)
+        m.fit(Ue, Ye, None)
+        opts = m.residual_options(recs)
+        if all(i < len(o) for i, o in zip(combo, opts)):
+            apply(m, opts, combo)
+            if trained:
+                for w in CV_WINDOWS:
+                    train_simulation_error(m, recs, w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
+                m._pack()
+            model = m
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
     model.selected_ = {sm.output: ((i - 1) // nf if i else -1) for sm, i in zip(model.submodels, combo)}
@@ -252,6 +281,8 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     }
     model.sim_training_ = {"kept": [{"windows": list(CV_WINDOWS), "method": "gradient", "cv": True}] if trained else []}
     model.lags_tried_ = tried
-    model.arx_reference_ = {"na": arx.na, "nb": arx.nb, "lag": ref_key, "cv_nrmse": ref.tolist()}
+    model.arx_reference_ = {"na": int(ref_key), "nb": int(ref_key), "lag": ref_key, "rule": "blocked cross-validation, 1-SE",
+                            "cv_nrmse": ref.tolist(), "cv_score_by_lag": {str(k): arx_rows[k][0] for k in fitted},
+                            "fitted_on": "estimation" if refit else "set1"}
     model.defer_gradient_ = False
     return model, tried

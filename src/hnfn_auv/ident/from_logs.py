@@ -205,17 +205,25 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
                        "selection": getattr(model, "selection_", {}), "simulation_training": getattr(model, "sim_training_", {})}
     t_hnfn = time.perf_counter() - t0
     t0 = time.perf_counter()
-    say("linear ARX: least squares on set 1, orders chosen on set 2 (free run)")
-    arx = ARXModel.select(Y1, U1, Y2, U2)
+    if legacy or physics:
+        say("linear ARX: least squares on set 1, orders chosen on set 2 (free run)")
+        arx = ARXModel.select(Y1, U1, Y2, U2)
+    else:  # the ARX(n, n) the cross-validation chose (its reference), fitted on set 1 like the HNFN
+        say("linear ARX: least squares on set 1, orders chosen by the blocked cross-validation")
+        ref_arx = model.arx_reference_
+        on_all = ref_arx.get("fitted_on") == "estimation"  # the data the HNFN's final fit used
+        arx = ARXModel(ref_arx["na"], ref_arx["nb"]).fit([np.vstack([a, b]) for a, b in zip(Y1, Y2)] if on_all else Y1,
+                                                         [np.vstack([a, b]) for a, b in zip(U1, U2)] if on_all else U1)
     t_arx = time.perf_counter() - t0
     names = ref.output_names
     metrics: dict = {"hnfn": {}, "arx": {}}
     preds: dict = {}
-    k0 = max(model.max_lag + 1, arx.na, arx.nb)  # score both from the same first sample of every record
+    # both start from the same measured first k0 samples of every record and are scored after them
+    k0 = max(model.max_lag + 1, arx.na, arx.nb)
     Yv = np.vstack([p.Y[k0:] for p in PV])
     for mode in MODES:
-        P = [model.predict(p.U, p.Y, None, mode, p.n_s) for p in PV]
-        Q = [arx.simulate(p.Y, p.U, mode, p.n_s) for p in PV]
+        P = [model.predict(p.U, p.Y, None, mode, p.n_s, n_initial=k0) for p in PV]
+        Q = [arx.simulate(p.Y, p.U, mode, p.n_s, n_initial=k0) for p in PV]
         metrics["hnfn"][mode] = _score(Yv, np.vstack([x[k0:] for x in P]), names)
         metrics["arx"][mode] = _score(Yv, np.vstack([x[k0:] for x in Q]), names)
         preds[f"hnfn_{mode}"] = P

@@ -251,7 +251,7 @@ class CoupledIdentifier:
         rows = [self.regression_data(j, U, Y, A, None if Y_regs is None else Y_regs[i]) for i, (U, Y, A) in enumerate(recs)]
         return np.vstack([r[0] for r in rows]), np.concatenate([r[1] for r in rows])
 
-    def holdout_errors(self, U, Y, A=None, mode: str = "free_run", n_s=1, scale=None) -> np.ndarray:
+    def holdout_errors(self, U, Y, A=None, mode: str = "free_run", n_s=1, scale=None, n_initial: int | None = None) -> np.ndarray:
         """Normalised RMSE per output (RMSE / std of the measured output, or / ``scale``) over one
         record or a list of records in ``mode``; +inf where the prediction is not finite. The
         selection score.
@@ -263,13 +263,19 @@ class CoupledIdentifier:
         the glider dive with the single hold-out of the AUV identifier it let residual HNFNs
         through that lost to ARX by 3.1x (w) and 12.4x (pitch) in the validation free run;
         not yet re-measured with the blocked cross-validation of the log identifier
-        (docs/benchmarks.md, "Identification, third session")."""
+        (docs/benchmarks.md, "Identification, third session").
+
+        ``n_initial`` (the blocked cross-validation's common start): in free run the first
+        ``n_initial`` samples of every record are measured and fed back (at least the model's
+        own ``max_lag + 1``) and only the predictions from sample ``n_initial`` on are scored, so
+        models of different lags are scored on the same samples from the same information."""
         recs = U if isinstance(U, list) and U and isinstance(U[0], tuple) else self._records(U, Y, A)
         D, Ys = [], []
+        k0 = int(n_initial) if n_initial else 0
         for u, y, a in recs:
-            P = self.predict(u, y, a, mode, n_s)
-            D.append(P - y)
-            Ys.append(y)
+            P = self.predict(u, y, a, mode, n_s, n_initial=n_initial)
+            D.append(P[k0:] - y[k0:])
+            Ys.append(y[k0:])
         Yall = np.vstack(Ys)
         sd = np.nanstd(Yall, axis=0) if scale is None else np.array(scale, dtype=float)
         sd[~(sd > 0)] = 1.0
@@ -715,8 +721,8 @@ class CoupledIdentifier:
         }
         return st
 
-    def _masks(self, Y, A, mode, n_s, learn_from_all, n_s_aux=1):
-        n_init = self.max_lag + 1
+    def _masks(self, Y, A, mode, n_s, learn_from_all, n_s_aux=1, n_initial=None):
+        n_init = max(self.max_lag + 1, int(n_initial or 0))
         fb = feedback_mask(Y, mode, n_s, n_initial=n_init)
         Yfb = np.where(fb, Y, np.nan)
         if self.n_aux:
@@ -733,13 +739,16 @@ class CoupledIdentifier:
         return y0, a0
 
     # ------------------------------------------------------------------ prediction
-    def predict(self, U, Y, A=None, mode: str = "free_run", n_s: int | Sequence[int] = 1, n_s_aux: int = 1) -> np.ndarray:
+    def predict(self, U, Y, A=None, mode: str = "free_run", n_s: int | Sequence[int] = 1, n_s_aux: int = 1,
+                n_initial: int | None = None) -> np.ndarray:
         """Predictions ŷ(k) (n, ny) of the frozen model in ``mode`` (NaN in the first row(s)).
 
         ``Y``/``A`` are the measurements (NaN = none); which of them are fed back follows the
-        mode: every one (``one_step``), those on the N_s grid (``sspm``), the first (``free_run``).
+        mode: every one (``one_step``), those on the N_s grid (``sspm``), the first (``free_run``:
+        ``max_lag + 1`` samples, or ``n_initial`` if more, so that models of different lags can
+        start from the same measured history).
         """
-        return self._run(U, Y, A, mode, n_s, adapt=False, n_s_aux=n_s_aux)[0]
+        return self._run(U, Y, A, mode, n_s, adapt=False, n_s_aux=n_s_aux, n_initial=n_initial)[0]
 
     def run_online(self, U, Y, A=None, mode: str = "one_step", n_s: int | Sequence[int] = 1, adapt: bool = True,
                    learn_from_all: bool = False, n_s_aux: int = 1) -> tuple[np.ndarray, "CoupledIdentifier"]:
@@ -755,12 +764,12 @@ class CoupledIdentifier:
         other._unpack()
         return Yhat, other
 
-    def _run(self, U, Y, A, mode, n_s, adapt, learn_from_all=True, inplace=False, n_s_aux=1):
+    def _run(self, U, Y, A, mode, n_s, adapt, learn_from_all=True, inplace=False, n_s_aux=1, n_initial=None):
         self._require()
         if mode not in MODES:
             raise ValueError(f"prediction mode: expected one of {MODES}, got {mode!r}")
         U, Y, A = self._check(U, Y, A)
-        Yfb, Ylearn, Afb = self._masks(Y, A, mode, n_s, learn_from_all, n_s_aux)
+        Yfb, Ylearn, Afb = self._masks(Y, A, mode, n_s, learn_from_all, n_s_aux, n_initial)
         y0, a0 = self._initial(Y, A)
         st = self._new_state(y0, a0)
         cf, sf, wf = (self._cf, self._sf, self._wf) if inplace else (self._cf.copy(), self._sf.copy(), self._wf.copy())
