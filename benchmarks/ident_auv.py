@@ -16,8 +16,11 @@ Protocol (fixed before the run, the same for every data set)
   1-SE rule toward fewer parameters; the model returned is fitted on set 1). For our plant
   ``fit_auv_identifier`` (the single hold-out of ``identifier.select_lags``). ``--physics``:
   the product family, single hold-out. Nothing is set per data set.
-* ARX = ``ARXModel.select``: least squares on data set 1, orders (1,1)..(4,4) chosen by the free-run
-  score on data set 2.
+* ARX: least squares on data set 1, orders (1,1)..(4,4) chosen by the same blocked cross-validation
+  as the HNFN (``identify_log``: the pure backbone of lag n is ARX(n, n); the lowest order within
+  one standard error of the best); for our plant and ``--physics``: ``ARXModel.select``, the
+  free-run score on data set 2. "ARX (set-2 orders)": the earlier baseline, ``ARXModel.select``,
+  beside it.
 * SysIdentPy 0.9.0 FROLS polynomial NARX (degree 2, lags 2, AIC term selection, least squares), one
   MISO model per output, trained on sets 1 + 2 joined (it takes one record), run in ``.venv-peers``
   (``benchmarks/setup_peers.sh``); missing → its column is empty.
@@ -34,7 +37,8 @@ Protocol (fixed before the run, the same for every data set)
     excitation runs; input sets ``paper`` (the paper's regressors as the residual HNFN's premises on
     a backbone over every measured signal), ``paper-regressors`` (the paper's regressors alone) and
     ``extended``.
-* Score: free-run RMSE on the validation record(s), from the same first sample for HNFN and ARX.
+* Score: free-run RMSE on the validation record(s); every model starts from the same measured first
+  k0 = max(4, its lags) samples and is scored from sample k0 on.
 * Speed: ``hnfn-auv identify`` on a synthetic 10 000-sample, 4-input, 3-output log (CLI wall time).
 """
 
@@ -153,17 +157,28 @@ def bench_log(name, log, say, validation=None):
     t0 = time.perf_counter()
     res = identify_log(log, validation=validation, physics=PHYSICS)
     total = time.perf_counter() - t0
+    from hnfn_auv.ident.arx import ARXModel
+    from hnfn_auv.ident.identifier import LAG_RANGE
+
     names = list(res.log.output_names)
     PV = res.sets["validation"]
-    k0 = max(res.model.max_lag + 1, res.arx.na)
+    # every model starts from the same measured first k0 samples and is scored after them
+    k0 = max(max(LAG_RANGE), res.model.max_lag + 1, res.arx.na)
     Yv = np.vstack([p.Y[k0:] for p in PV])
     st = res.metrics["hnfn_structure"]
+    # the earlier baseline: orders chosen on data set 2 alone (ARXModel.select), fitted on set 1
+    arx2 = ARXModel.select([p.Y for p in res.sets["set1"]], [p.U for p in res.sets["set1"]],
+                           [p.Y for p in res.sets["set2"]], [p.U for p in res.sets["set2"]])
+    free = lambda f: np.vstack([f(p)[k0:] for p in PV])  # noqa: E731
     out = {
-        "HNFN": {"rmse": rmse_cols(Yv, np.vstack([P[k0:] for P in res.predictions["hnfn_free_run"]]), names),
+        "HNFN": {"rmse": rmse_cols(Yv, free(lambda p: res.model.predict(p.U, p.Y, None, "free_run", n_initial=k0)), names),
                  "fit_s": res.timing_s["hnfn_fit"], "structure": {"lags": st["lags"], "residual": st["residual_candidate"],
+                                                                  "chosen": st.get("selection", {}).get("chosen"),
                                                                   "simulation_training": st["simulation_training"]}},
-        "ARX": {"rmse": rmse_cols(Yv, np.vstack([Q[k0:] for Q in res.predictions["arx_free_run"]]), names),
+        "ARX": {"rmse": rmse_cols(Yv, free(lambda p: res.arx.simulate(p.Y, p.U, "free_run", n_initial=k0)), names),
                 "fit_s": res.timing_s["arx_fit"], "orders": [res.arx.na, res.arx.nb]},
+        "ARX (set-2 orders)": {"rmse": rmse_cols(Yv, free(lambda p: arx2.simulate(p.Y, p.U, "free_run", n_initial=k0)), names),
+                               "fit_s": None, "orders": [arx2.na, arx2.nb]},
     }
     say(f"{name}: SysIdentPy NARX")
     est = res.sets["set1"] + res.sets["set2"]
@@ -301,7 +316,7 @@ def _md_table(block):
         cells = [f"{r[c]:.4g}" if r and np.isfinite(r[c]) else "diverged/—" for c in ch]
         fit = row.get("fit_s")
         lines.append(f"| {name} | " + " | ".join(cells) + (f" | {fit:.2f} |" if fit is not None else " | — |"))
-    h = [k for k in block["models"] if k.startswith("HNFN")]
+    h = [k for k in block["models"] if k.startswith("HNFN") or k == "ARX (set-2 orders)"]
     a = block["models"]["ARX"]["rmse"]
     for k in h:
         r = block["models"][k]["rmse"]

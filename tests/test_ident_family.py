@@ -61,6 +61,9 @@ def test_linear_system_is_recovered_and_matches_arx_free_run(linear_result):
     assert coef["y1@1"] == pytest.approx(-0.5, abs=0.02)
     assert coef["a"] == pytest.approx(0.3, abs=0.01) and coef["b@1"] == pytest.approx(0.1, abs=0.01)
     assert m["hnfn_structure"]["lags"] >= 2
+    # the ARX baseline's orders come from the same blocked cross-validation: the true (2, 2)
+    assert m["arx_orders"] == {"na": 2, "nb": 2}
+    assert m["hnfn_structure"]["arx_reference"]["rule"].startswith("blocked cross-validation")
 
 
 def _fitted_state(res):

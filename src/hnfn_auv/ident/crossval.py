@@ -7,8 +7,7 @@ cross-validation"):
   is cut into ``CV_FOLDS`` contiguous blocks: data set 1 into ``CV_FOLDS − 1`` equal blocks, data
   set 2 is the last block. Fold k holds block k of every record out; its training records are the
   pieces before and after the held block, each its own record (multi-experiment fitting: no
-  regressor is ever built across a held block or a record boundary). The last fold is exactly
-  the split "fit on set 1, score on set 2", and its model is the one returned.
+  regressor is ever built across a held block or a record boundary).
 * **Candidates.** For every lag n (``LAG_RANGE``) the backbone (ARX(n, n) by least squares) and
   the residual HNFN candidates (``RESIDUAL_CANDIDATES`` × ``RESIDUAL_FEEDS``) are fitted in every
   fold on its training records. A candidate assigns one residual option (or none) to every
@@ -16,17 +15,24 @@ cross-validation"):
   ``CV_TRAIN_TOP`` best candidates and the best pure backbone also compete after a short
   simulation-error training (Levenberg–Marquardt on windows of ``CV_WINDOWS`` samples, in every
   fold on its training records, no acceptance test inside).
-* **Score.** Free-run RMSE of every output on the held block (from measured initial conditions),
-  divided by the output's standard deviation over the whole estimation record; per fold the
-  root mean square over the outputs; the CV score is the mean over the folds.
-* **Never worse than ARX, in CV form.** The reference is the linear ARX of the orders that
-  ``ARXModel.select`` picks (the baseline's own protocol), i.e. the pure backbone of that lag,
-  cross-validated on the same folds. A candidate is admissible if no output's mean held-block
-  error exceeds the reference's by more than ``SELECTION_TOLERANCE``; the reference itself is
-  always admissible, so the worst case is ARX.
-* **1-SE rule.** Among the admissible candidates, b has the lowest CV score; the candidate
-  returned is the one with the fewest parameters whose paired difference to b over the folds
-  has a mean within one standard error of that difference (ties: the lower score).
+* **Score.** Free-run RMSE of every output on the held block, divided by the output's standard
+  deviation over the whole estimation record; per fold the root mean square over the outputs;
+  the CV score is the mean over the folds. Every candidate, whatever its lag, starts from the
+  same measured first ``max(lags)`` samples of the held block and is scored from the next one
+  on (a common start: a model of higher lag gets no more measured history, and no prediction
+  made from an incomplete history is scored).
+* **The ARX baseline and reference** is ARX(n, n) = the pure backbone of lag n, n chosen by the
+  same CV score with the 1-SE rule: the lowest order whose paired per-fold difference to the
+  best order has a mean within one standard error (orders are nested, so "lowest" is the
+  simplest). ``identify_log`` compares the HNFN with exactly this model.
+* **Never worse than ARX, in CV form.** A candidate is admissible only if, **in every fold and
+  on every output**, its held-block error is at most (1 + ``SELECTION_TOLERANCE``) × the
+  reference's. The reference itself is admissible, so the worst case is ARX.
+* **Choice**: the admissible candidate with the lowest CV score.
+* **Final fit** (``CV_REFIT``): the chosen structure refitted on the whole estimation record
+  of every experiment (sets 1 + 2, contiguous, each record on its own), with its simulation-
+  error training if it was chosen trained; ``identify_log`` fits the ARX baseline on the same
+  records. With ``refit=False`` the last fold's model (fitted on set 1) is returned.
 
 Validation records are never seen. The physics (product) family keeps the single hold-out rule
 of :func:`~hnfn_auv.ident.identifier.select_lags`.
@@ -43,12 +49,12 @@ import numpy as np
 from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled)
 
-__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_MIN_PIECE", "blocked_folds", "select_cv"]
+__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_MIN_PIECE", "CV_REFIT", "blocked_folds", "select_cv"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after simulation-error training [choice: speed budget]
 CV_WINDOWS: tuple = (10, 40)  # that training: windows of these lengths on each fold's training records
-CV_REFIT = False         # the model returned: the chosen structure refitted on sets 1 + 2 (True) or the last fold's set-1 fit
+CV_REFIT = True          # the model returned: the chosen structure refitted on the whole estimation record (sets 1 + 2) [choice: measured 2026-12-16, docs/benchmarks.md]
 CV_MIN_PIECE = 20        # a training piece or held block shorter than this (samples) is not used
 
 
@@ -100,8 +106,8 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
 
     ``factory(n)`` makes an unfitted backbone-family identifier of lag n; ``U1, Y1, U2, Y2`` are
     lists of records, ``U1[r]``/``U2[r]`` the contiguous set-1 / set-2 parts of record r.
-    Returns ``(model, tried)``: the chosen structure fitted on set 1 (the last fold) and the CV
-    record of every candidate."""
+    Returns ``(model, tried)``: the chosen structure fitted on the estimation records (``refit``,
+    default ``CV_REFIT``; else on set 1, the last fold) and the CV record of every candidate."""
     from hnfn_auv.ident.simerror import supports, train_simulation_error
 
     say = progress or (lambda msg: None)
@@ -180,7 +186,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         return pool[(key, combo, trained)]
 
     # 2. the reference and the ARX baseline: ARX(n, n) = the pure backbone of lag n, n chosen by the
-    # same CV score and the same 1-SE rule toward fewer parameters (the lowest lag within it)
+    # same CV score and the 1-SE rule toward the lower order (orders are nested)
     n_sub = len(next(iter(fitted.values())).models[0].submodels)
     zero = (0,) * n_sub
     arx_rows = {k: summary(add(k, zero)) for k in fitted}
@@ -189,10 +195,11 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         raise ValueError("blocked cross-validation: no ARX order gave a finite free run on every held block")
     ref_key = min(_within_one_se({k: arx_rows[k][1] for k in arx_ok}), key=lambda k: (int(k), arx_rows[k][0]))
     ref = arx_rows[ref_key][2]
-    bound = ref * (1.0 + SELECTION_TOLERANCE) + 1e-15
+    ref_E = pool[(ref_key, zero, False)]
 
     def admissible(E):
-        return bool(np.all(np.isfinite(E)) and np.all(np.mean(E, axis=0) <= bound))
+        """Never worse than the ARX reference by more than the tolerance, on every output in every fold."""
+        return bool(np.all(np.isfinite(E)) and np.all(E <= ref_E * (1.0 + SELECTION_TOLERANCE) + 1e-15))
 
     # 3. greedy per output from the pure backbone, at every lag
     for key, lg in fitted.items():
@@ -220,7 +227,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
             say(f"lag {key}: simulation-error training in every fold")
             add(key, combo, True)
 
-    # 5. choice: admissible, lowest CV score, then the 1-SE rule toward fewer parameters
+    # 5. choice: the admissible candidate with the lowest CV score
     def n_params(key, combo):
         lg = fitted[key]
         m, opts = lg.models[-1], lg.options[-1]
@@ -234,8 +241,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     rows = {k: summary(E) for k, E in pool.items()}
     ok = [k for k in pool if admissible(pool[k])]
     b = min(ok, key=lambda k: rows[k][0])
-    within = _within_one_se({k: rows[k][1] for k in ok})
-    chosen = min(within, key=lambda k: (n_params(k[0], k[1]), rows[k][0]))
+    chosen = b
 
     def label(k):
         key, combo, trained = k
@@ -246,7 +252,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
                         "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
 
-    # 6. the model of the last fold (fit on set 1, exactly), with the chosen structure
+    # 6. the chosen structure: the last fold's model (fit on set 1), or refitted on sets 1 + 2
     key, combo, trained = chosen
     lg = fitted[key]
     model = lg.models[-1]
