@@ -12,15 +12,17 @@ Protocol (fixed before the run, the same for every data set)
   residual, lags 1..4, residual candidates (fitted on one-step, SSPM-fed and free-run
   regressors) per output and a short simulation-error training of the best candidates, all
   chosen by blocked cross-validation over the estimation record (``crossval.select_cv``: 4
-  contiguous folds, free-run score on the held block, never worse than ARX per output in CV,
-  1-SE rule toward fewer parameters; the model returned is fitted on set 1). For our plant
-  ``fit_auv_identifier`` (the single hold-out of ``identifier.select_lags``). ``--physics``:
-  the product family, single hold-out. Nothing is set per data set.
-* ARX: least squares on data set 1, orders (1,1)..(4,4) chosen by the same blocked cross-validation
-  as the HNFN (``identify_log``: the pure backbone of lag n is ARX(n, n); the lowest order within
-  one standard error of the best); for our plant and ``--physics``: ``ARXModel.select``, the
-  free-run score on data set 2. "ARX (set-2 orders)": the earlier baseline, ``ARXModel.select``,
-  beside it.
+  contiguous folds, free-run score on the held block from a common measured start of 4
+  samples; admissible only if within 1 % of the CV-chosen ARX on every output in every fold;
+  the best admissible CV score; the chosen structure refitted on the whole estimation record).
+  For our plant ``fit_auv_identifier`` (the single hold-out of ``identifier.select_lags``).
+  ``--physics``: the product family, single hold-out. Nothing is set per data set.
+* ARX: least squares on the records of the HNFN's final fit (the whole estimation record), orders
+  (1,1)..(4,4) chosen by the same blocked cross-validation as the HNFN (``identify_log``: the pure
+  backbone of lag n is ARX(n, n); the lowest order within one standard error of the best); for
+  our plant and ``--physics``: ``ARXModel.select``, fitted on data set 1, orders by the free-run
+  score on data set 2. "ARX (set-2 orders)": the earlier baseline, ``ARXModel.select`` (fitted
+  on set 1, orders chosen on set 2), beside it.
 * SysIdentPy 0.9.0 FROLS polynomial NARX (degree 2, lags 2, AIC term selection, least squares), one
   MISO model per output, trained on sets 1 + 2 joined (it takes one record), run in ``.venv-peers``
   (``benchmarks/setup_peers.sh``); missing → its column is empty.

@@ -4,8 +4,10 @@ One MISO sub-model per logged output, all running together SSPM-fed like the AUV
 family (``backbone_identifier``): the regressors of ARX(n, n) (every input and output at lags
 0..n−1), a linear backbone fitted by least squares (it *is* ARX(n, n)) plus an HNFN on its
 residual; lags, residual candidate and simulation-error training all chosen by blocked
-cross-validation over the estimation record (``crossval.select_cv``), never on validation. The same split trains the linear ARX baseline
-(orders 1..4 chosen on data set 2), so both are compared in free run on data neither has seen.
+cross-validation over the estimation record (``crossval.select_cv``), never on validation. The
+linear ARX baseline has its orders (1..4) chosen by the same cross-validation and is fitted on
+the same records as the HNFN's final fit, so both are compared in free run on data neither has
+seen, from the same measured start.
 Several experiments (logs) may be given; each is split and simulated on its own.
 """
 
@@ -155,7 +157,9 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
     backbone plus an HNFN on its residual, with every choice (lags, residual candidate per
     output, simulation-error training) made by blocked cross-validation over the estimation
     records (data sets 1 + 2, :func:`~hnfn_auv.ident.crossval.select_cv`); the model is the
-    chosen structure fitted on set 1; the validation records are scored only.
+    chosen structure refitted on the estimation records; the ARX baseline is the ARX(n, n) the
+    same cross-validation chose, fitted on the same records; the validation records are scored
+    only.
     ``physics=True``: the sub-models also carry the product regressors of the outputs
     (``identifier.physics_terms``), offered as alternative backbones; this family keeps the
     single hold-out of data set 2 (:func:`~hnfn_auv.ident.identifier.select_lags`). Off by
