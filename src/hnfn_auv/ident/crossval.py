@@ -78,6 +78,16 @@ def blocked_folds(n1s: Sequence[int], n2s: Sequence[int], k: int = CV_FOLDS) -> 
     return [f for f in folds if f["train"] and f["held"]]
 
 
+def _train(m, recs) -> None:
+    """The short simulation-error training of a candidate on ``recs`` (in every fold on its
+    training records, and in the final refit on the estimation records)."""
+    from hnfn_auv.ident.simerror import train_simulation_error
+
+    for w in CV_WINDOWS:
+        train_simulation_error(m, recs, w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
+    m._pack()
+
+
 def _within_one_se(fold_scores: dict) -> list:
     """The keys whose per-fold scores differ from the best key's (lowest mean) by a paired mean
     within one standard error of that difference (the 1-SE rule; the best key is always in)."""
@@ -108,7 +118,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     lists of records, ``U1[r]``/``U2[r]`` the contiguous set-1 / set-2 parts of record r.
     Returns ``(model, tried)``: the chosen structure fitted on the estimation records (``refit``,
     default ``CV_REFIT``; else on set 1, the last fold) and the CV record of every candidate."""
-    from hnfn_auv.ident.simerror import supports, train_simulation_error
+    from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
     refit = CV_REFIT if refit is None else bool(refit)
@@ -163,9 +173,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
             apply(m, lg.options[i], combo)
             if trained:
                 m = copy.deepcopy(m)
-                for w in CV_WINDOWS:
-                    train_simulation_error(m, pieces(m, fl[i]["train"]), w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
-                m._pack()
+                _train(m, pieces(m, fl[i]["train"]))
                 out.append(m)
             E[i] = m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd, n_initial=start)
         return E, out
@@ -268,9 +276,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         if all(i < len(o) for i, o in zip(combo, opts)):
             apply(m, opts, combo)
             if trained:
-                for w in CV_WINDOWS:
-                    train_simulation_error(m, recs, w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
-                m._pack()
+                _train(m, recs)
             model = m
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)

@@ -261,9 +261,10 @@ class CoupledIdentifier:
         ARX reference (``ARXModel.simulate``, NaN there) does not have. Scoring from sample
         ``max_lag + 1`` instead was measured on 2026-12-16: it is the fairer comparison, but on
         the glider dive with the single hold-out of the AUV identifier it let residual HNFNs
-        through that lost to ARX by 3.1x (w) and 12.4x (pitch) in the validation free run;
-        not yet re-measured with the blocked cross-validation of the log identifier
-        (docs/benchmarks.md, "Identification, third session").
+        through that lost to ARX by 3.1x (w) and 12.4x (pitch) in the validation free run
+        (docs/benchmarks.md, "Identification, third session"). The blocked cross-validation of
+        the log identifier scores with ``n_initial`` (below) and guards against such candidates
+        by its every-fold admissibility ("Identification, fourth session").
 
         ``n_initial`` (the blocked cross-validation's common start): in free run the first
         ``n_initial`` samples of every record are measured and fed back (at least the model's
