@@ -4,8 +4,10 @@ One MISO sub-model per logged output, all running together SSPM-fed like the AUV
 family (``backbone_identifier``): the regressors of ARX(n, n) (every input and output at lags
 0..n−1), a linear backbone fitted by least squares (it *is* ARX(n, n)) plus an HNFN on its
 residual; lags, residual candidate and simulation-error training all chosen by blocked
-cross-validation over the estimation record (``crossval.select_cv``), never on validation. The same split trains the linear ARX baseline
-(orders 1..4 chosen on data set 2), so both are compared in free run on data neither has seen.
+cross-validation over the estimation record (``crossval.select_cv``), never on validation. The
+linear ARX baseline has its orders (1..4) chosen by the same cross-validation and is fitted on
+the same records as the HNFN's final fit, so both are compared in free run on data neither has
+seen, from the same measured start.
 Several experiments (logs) may be given; each is split and simulated on its own.
 """
 
@@ -155,7 +157,9 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
     backbone plus an HNFN on its residual, with every choice (lags, residual candidate per
     output, simulation-error training) made by blocked cross-validation over the estimation
     records (data sets 1 + 2, :func:`~hnfn_auv.ident.crossval.select_cv`); the model is the
-    chosen structure fitted on set 1; the validation records are scored only.
+    chosen structure refitted on the estimation records; the ARX baseline is the ARX(n, n) the
+    same cross-validation chose, fitted on the same records; the validation records are scored
+    only.
     ``physics=True``: the sub-models also carry the product regressors of the outputs
     (``identifier.physics_terms``), offered as alternative backbones; this family keeps the
     single hold-out of data set 2 (:func:`~hnfn_auv.ident.identifier.select_lags`). Off by
@@ -205,17 +209,25 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
                        "selection": getattr(model, "selection_", {}), "simulation_training": getattr(model, "sim_training_", {})}
     t_hnfn = time.perf_counter() - t0
     t0 = time.perf_counter()
-    say("linear ARX: least squares on set 1, orders chosen on set 2 (free run)")
-    arx = ARXModel.select(Y1, U1, Y2, U2)
+    if legacy or physics:
+        say("linear ARX: least squares on set 1, orders chosen on set 2 (free run)")
+        arx = ARXModel.select(Y1, U1, Y2, U2)
+    else:  # the ARX(n, n) the cross-validation chose (its reference), fitted on set 1 like the HNFN
+        say("linear ARX: least squares on set 1, orders chosen by the blocked cross-validation")
+        ref_arx = model.arx_reference_
+        on_all = ref_arx.get("fitted_on") == "estimation"  # the data the HNFN's final fit used
+        arx = ARXModel(ref_arx["na"], ref_arx["nb"]).fit([np.vstack([a, b]) for a, b in zip(Y1, Y2)] if on_all else Y1,
+                                                         [np.vstack([a, b]) for a, b in zip(U1, U2)] if on_all else U1)
     t_arx = time.perf_counter() - t0
     names = ref.output_names
     metrics: dict = {"hnfn": {}, "arx": {}}
     preds: dict = {}
-    k0 = max(model.max_lag + 1, arx.na, arx.nb)  # score both from the same first sample of every record
+    # both start from the same measured first k0 samples of every record and are scored after them
+    k0 = max(model.max_lag + 1, arx.na, arx.nb)
     Yv = np.vstack([p.Y[k0:] for p in PV])
     for mode in MODES:
-        P = [model.predict(p.U, p.Y, None, mode, p.n_s) for p in PV]
-        Q = [arx.simulate(p.Y, p.U, mode, p.n_s) for p in PV]
+        P = [model.predict(p.U, p.Y, None, mode, p.n_s, n_initial=k0) for p in PV]
+        Q = [arx.simulate(p.Y, p.U, mode, p.n_s, n_initial=k0) for p in PV]
         metrics["hnfn"][mode] = _score(Yv, np.vstack([x[k0:] for x in P]), names)
         metrics["arx"][mode] = _score(Yv, np.vstack([x[k0:] for x in Q]), names)
         preds[f"hnfn_{mode}"] = P
