@@ -53,14 +53,24 @@ def test_linear_system_is_recovered_and_matches_arx_free_run(linear_result):
     for n in ("y1", "y2"):
         h, a = m["hnfn"]["free_run"][n], m["arx"]["free_run"][n]
         assert h <= 1.02 * a, (n, h, a)
-    # the backbone recovers the true coefficients: y1(k+1) = 1.2 y1 - 0.5 y1(k-1) + 0.1 y2 + 0.3 a + 0.1 b(k-1)
+    # it recovers the system: on a fresh noise-free record its free run reproduces the true
+    # outputs within 0.5 % of their standard deviation (as ARX does). At lag 2 the backbone's
+    # coefficients are the true ones; at a higher lag an output-error trained backbone spreads
+    # the same dynamics over the extra lags, so the comparison is made on the responses.
     model = linear_result.model
-    sm = model.submodels[0]
-    coef = dict(zip(sm.regressors, model.lin_[0][1:]))
-    assert coef["y1"] + 1.0 == pytest.approx(1.2, abs=0.02)  # increment model: ỹ(k) enters with +1
-    assert coef["y1@1"] == pytest.approx(-0.5, abs=0.02)
-    assert coef["a"] == pytest.approx(0.3, abs=0.01) and coef["b@1"] == pytest.approx(0.1, abs=0.01)
+    fresh = _linear_log(2000, seed=7, noise=0.0)
+    k0 = 5
+    P = model.predict(fresh.U, fresh.Y, None, "free_run")[k0:]
+    Q = linear_result.arx.simulate(fresh.Y, fresh.U, "free_run")[k0:]
+    sd = np.std(fresh.Y[k0:], axis=0)
+    assert np.all(np.sqrt(np.mean((P - fresh.Y[k0:]) ** 2, axis=0)) / sd < 0.005)
+    assert np.all(np.sqrt(np.mean((Q - fresh.Y[k0:]) ** 2, axis=0)) / sd < 0.005)
     assert m["hnfn_structure"]["lags"] >= 2
+    if m["hnfn_structure"]["lags"] == 2:  # y1(k+1) = 1.2 y1 - 0.5 y1(k-1) + 0.1 y2 + 0.3 a + 0.1 b(k-1)
+        coef = dict(zip(model.submodels[0].regressors, model.lin_[0][1:]))
+        assert coef["y1"] + 1.0 == pytest.approx(1.2, abs=0.02)  # increment model: ỹ(k) enters with +1
+        assert coef["y1@1"] == pytest.approx(-0.5, abs=0.02)
+        assert coef["a"] == pytest.approx(0.3, abs=0.01) and coef["b@1"] == pytest.approx(0.1, abs=0.01)
 
 
 def _fitted_state(res):

@@ -131,3 +131,61 @@ def test_no_admissible_structure_falls_back_to_arx_itself():
     P = model.predict(U2, Y2, None, "free_run")[arx.na:, 0]
     Q = arx.simulate(Y2, U2, "free_run")[arx.na:, 0]
     np.testing.assert_allclose(P, Q, rtol=1e-6, atol=1e-9 * np.std(y2))
+
+
+def _one_step_residual_fit(records):
+    """The backbone of lag 2 with a residual HNFN fitted to the one-step residual (no training)."""
+    (u1, y1), _, _ = records
+    m = backbone_identifier(("u",), ("y",), 1.0, 2)
+    recs = m._records(u1, y1, None)
+    m.fit(u1, y1, None)
+    options = m.residual_options(recs)
+    m.models_[0] = options[0][1]  # candidate 0 on the measured (one-step) regressors
+    m._pack()
+    assert np.any(m.models_[0].weights_)
+    return m, recs
+
+
+def _free_run_rmse(m, u, y):
+    L = m.max_lag + 1
+    return float(np.sqrt(np.mean((m.predict(u, y, None, "free_run")[L:, 0] - y[L:, 0]) ** 2)))
+
+
+def test_training_schedule_lowers_the_free_run_error_of_a_one_step_fit(records):
+    """The schedule of the cross-validated selection (windows growing to the free run) on the
+    saturating two-tank system: the one-step fit is poor in free run on a fresh record, the
+    trained model is far better there, every stage is reported and the guard never acted."""
+    m, recs = _one_step_residual_fit(records)
+    u, y = records[2]
+    e0 = _free_run_rmse(m, u, y)
+    stages = S.train_schedule(m, recs)
+    e1 = _free_run_rmse(m, u, y)
+    assert [s["window"] for s in stages] == [w if w else "free_run" for w, _ in S.TRAIN_STAGES]
+    assert any(s["kept"] for s in stages)
+    assert e1 < 0.7 * e0, (e0, e1)
+    assert S.free_run_clip_count(m, [(u, y, np.zeros((u.shape[0], 0)))]) == 0
+    # the trained parameters are the model's own (written back, and packed for the kernels)
+    np.testing.assert_allclose(m.lin_[0][0], m._SF[0, 8])
+
+
+def test_training_schedule_rejects_a_stage_whose_free_run_diverges_or_sticks(records, monkeypatch):
+    """The stability guard: a stage that makes the free run hit the prediction clip (here a
+    training step that turns the backbone unstable) is not kept; the model is restored exactly."""
+    m, recs = _one_step_residual_fit(records)
+    before = (m.lin_[0].copy(), m.models_[0].weights_.copy(), m._RF.copy())
+    assert S.free_run_clip_count(m, recs) == 0
+
+    def unstable(model, recs_, window, iterations, max_rows=None, subs=None):
+        ro, N = model._SI[0, 4], model._SI[0, 1]
+        model._RF[ro:ro + N, 2] = 0.0
+        model._RF[ro + 1, 2] = 0.8  # ỹ(k) enters with 1 + 0.8: the free run grows until the clip holds it
+        S._write_back(model)
+        return {}
+
+    monkeypatch.setattr(S, "train_simulation_error", unstable)
+    stages = S.train_schedule(m, recs, stages=((None, 1),))
+    assert stages[0]["kept"] is False and stages[0]["guard_free_run"] > 0
+    np.testing.assert_array_equal(m.lin_[0], before[0])
+    np.testing.assert_array_equal(m.models_[0].weights_, before[1])
+    np.testing.assert_array_equal(m._RF, before[2])
+    assert S.free_run_clip_count(m, recs) == 0

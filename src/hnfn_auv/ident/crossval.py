@@ -12,10 +12,13 @@ cross-validation"):
 * **Candidates.** For every lag n (``LAG_RANGE``) the backbone (ARX(n, n) by least squares) and
   the residual HNFN candidates (``RESIDUAL_CANDIDATES`` × ``RESIDUAL_FEEDS``) are fitted in every
   fold on its training records. A candidate assigns one residual option (or none) to every
-  sub-model; they are searched greedily output by output from the pure backbone. The
-  ``CV_TRAIN_TOP`` best candidates and the best pure backbone also compete after a short
-  simulation-error training (Levenberg–Marquardt on windows of ``CV_WINDOWS`` samples, in every
-  fold on its training records, no acceptance test inside).
+  sub-model; they are searched greedily output by output from the pure backbone. Every
+  candidate of that search also competes after **simulation-error training**
+  (:func:`~hnfn_auv.ident.simerror.train_schedule`: Levenberg–Marquardt of the backbone and the
+  residual's consequents jointly on windows that grow to the free run, ``TRAIN_STAGES``, with the
+  stability guard), in every fold on its training records: the best pure backbone first, then
+  the others feed by feed in turn, each feed's by CV score as fitted, within a fixed compute
+  budget (``CV_TRAIN_BUDGET``).
 * **Score.** Free-run RMSE of every output on the held block (from measured initial conditions),
   divided by the output's standard deviation over the whole estimation record; per fold the
   root mean square over the outputs; the CV score is the mean over the folds.
@@ -40,14 +43,16 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
-                                       SELECTION_TOLERANCE, _pooled)
+from hnfn_auv.ident.identifier import LAG_RANGE, RESIDUAL_FEEDS, SELECTION_MODE, SELECTION_ROWS, SELECTION_TOLERANCE, _pooled
 
-__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_MIN_PIECE", "blocked_folds", "select_cv"]
+__all__ = ["CV_FOLDS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "blocked_folds", "select_cv"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
-CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after simulation-error training [choice: speed budget]
-CV_WINDOWS: tuple = (10, 40)  # that training: windows of these lengths on each fold's training records
+# simulation-error training in the selection: at most this many training-record rows × sub-models,
+# summed over the folds and the trained candidates (the best pure backbone is always trained)
+# [choice: a compute budget, the same for every data set; a one-output record of a few thousand
+# samples trains every candidate, the 10 000-sample three-output speed log only a few]
+CV_TRAIN_BUDGET = 150_000
 CV_MIN_PIECE = 20        # a training piece or held block shorter than this (samples) is not used
 
 
@@ -87,8 +92,15 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     lists of records, ``U1[r]``/``U2[r]`` the contiguous set-1 / set-2 parts of record r.
     Returns ``(model, tried)``: the chosen structure fitted on set 1 (the last fold) and the CV
     record of every candidate."""
+    from hnfn_auv.hnfn.model import _one_blas_thread
+
+    with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
+        return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds)
+
+
+def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
     from hnfn_auv.ident.arx import ARXModel
-    from hnfn_auv.ident.simerror import supports, train_simulation_error
+    from hnfn_auv.ident.simerror import supports, train_schedule
 
     say = progress or (lambda msg: None)
     U1, Y1, U2, Y2 = (list(x) if isinstance(x, (list, tuple)) else [x] for x in (U1, Y1, U2, Y2))
@@ -141,9 +153,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
             apply(m, lg.options[i], combo)
             if trained:
                 m = copy.deepcopy(m)
-                for w in CV_WINDOWS:
-                    train_simulation_error(m, pieces(m, fl[i]["train"]), w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
-                m._pack()
+                m.sim_training_ = {"stages": train_schedule(m, pieces(m, fl[i]["train"]), max_rows=SELECTION_ROWS)}
                 out.append(m)
             E[i] = m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd)
         return E, out
@@ -188,14 +198,24 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
                     best, cur_sc = c, sc
             if best is not None:
                 cur = best
-    # 4. the best candidates as fitted and the best pure backbone, after simulation-error training
-    if all(supports(lg.models[0]) for lg in fitted.values()) and CV_WINDOWS:
+    # 4. every candidate of the search also after simulation-error training: the best pure
+    #    backbone first, then the others by CV score as fitted, within the compute budget
+    if all(supports(lg.models[0]) for lg in fitted.values()):
         ranked = sorted((k for k in pool if np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
-        top = ranked[:CV_TRAIN_TOP]
         pure = [k for k in ranked if k[1] == zero]
-        if pure and pure[0] not in top:
-            top.append(pure[0])
-        for key, combo, _ in top:
+        # the others by feed in turn (pure backbones, one-step, SSPM-fed, free-run fits), each
+        # feed's by CV score as fitted: the as-fitted score does not rank across feeds (a fit on
+        # the free-run regressors scores worst as fitted and among the best once trained)
+        nf = len(RESIDUAL_FEEDS)
+        group = lambda k: next(((i - 1) % nf + 1 for i in k[1] if i), 0)  # noqa: E731
+        queues = [[k for k in ranked if group(k) == g and k not in pure[:1]] for g in range(nf + 1)]
+        order = pure[:1] + [q[i] for i in range(max(map(len, queues))) for q in queues if i < len(q)]
+        spent = 0
+        for key, combo, _ in order:
+            cost = sum(sum(b - a for _, a, b in f["train"]) for f in fl) * n_sub
+            if spent and spent + cost > CV_TRAIN_BUDGET:
+                break
+            spent += cost
             say(f"lag {key}: simulation-error training in every fold")
             add(key, combo, True)
 
@@ -250,7 +270,12 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
     }
-    model.sim_training_ = {"kept": [{"windows": list(CV_WINDOWS), "method": "gradient", "cv": True}] if trained else []}
+    n_trained = sum(1 for k in pool if k[2])
+    if trained:
+        model.sim_training_ = {"kept": [{"window": st["window"], "method": "gradient", "cv": True} for st in model.sim_training_["stages"]
+                                        if st["kept"]], "stages": model.sim_training_["stages"], "candidates_trained": n_trained}
+    else:
+        model.sim_training_ = {"kept": [], "candidates_trained": n_trained}
     model.lags_tried_ = tried
     model.arx_reference_ = {"na": arx.na, "nb": arx.nb, "lag": ref_key, "cv_nrmse": ref.tolist()}
     model.defer_gradient_ = False

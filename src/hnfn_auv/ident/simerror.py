@@ -32,12 +32,19 @@ from numba import njit
 from hnfn_auv.hnfn.kernels import forward_details_r, output_gradients_ws
 from hnfn_auv.ident.kernels import clip_prediction, sub_hnfn, sub_regressors
 
-__all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_error", "supports", "LM_ITERATIONS"]
+__all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_error", "train_schedule", "supports", "LM_ITERATIONS",
+           "TRAIN_STAGES"]
 
 LM_ITERATIONS = 5      # Levenberg–Marquardt iterations per sub-model and window stage [choice]
 LM_RETRIES = 4         # damping increases per iteration before it gives up [choice]
 _NO_AUX = np.zeros(0)   # the trained models have no aux states (``supports``)
 NORMAL_ROWS = 4000     # rows of the Gauss–Newton matrix JᵀJ at most (evenly strided) [choice: bounds the cost]
+# The training schedule of the cross-validated selection (``train_schedule``): windows that grow
+# to the full record, (window, Levenberg–Marquardt iterations) per stage, None = the free run.
+# [choice: the model is used in free run, so the training ends on the free-run error; the short
+# windows first are a continuation path — their error surface is smoother and has fewer poor
+# local minima than the free run's — not alternative models]
+TRAIN_STAGES: tuple = ((10, 8), (40, 8), (160, 8), (None, 8))
 
 
 @njit(cache=True)
@@ -377,6 +384,47 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
     return {model.submodels[j].output: {"cost_before": c0[j], "cost_after": c[j]} for j in subs}
 
 
+def train_schedule(model, recs, stages=TRAIN_STAGES, max_rows=None) -> list[dict]:
+    """Simulation-error training of ``model`` on ``recs`` through ``stages`` ((window, iterations)
+    each; None = the free run), every stage starting from the model kept so far, with the
+    **stability guard**: a stage is kept only if the free run over ``recs`` stays finite and the
+    prediction guard holds it no more often than before the stage (a model whose free run sticks
+    at the clip or diverges is never accepted). ``max_rows`` thins the windows (not the free
+    run). Returns per stage {window, kept, guard (free-run predictions held), cost}."""
+    out = []
+    clip0, ok0 = _guard(model, recs)
+    for w, it in stages:
+        old_lin = [l.copy() for l in model.lin_]
+        old_W = [m.weights_.copy() for m in model.models_]
+        cost = train_simulation_error(model, recs, w, it, max_rows=None if w is None else max_rows)
+        model._pack()
+        clip1, ok1 = _guard(model, recs)
+        kept = ok1 and (clip1 <= clip0 or not ok0)
+        if kept:
+            clip0, ok0 = clip1, ok1
+        else:
+            model.lin_ = old_lin
+            for m, W in zip(model.models_, old_W):
+                m.weights_ = W
+            model._pack()
+        out.append({"window": "free_run" if w is None else int(w), "kept": bool(kept), "guard_free_run": int(clip1),
+                    "cost": cost})
+    return out
+
+
+def _guard(model, recs) -> tuple[int, bool]:
+    """(free-run predictions over ``recs`` held by the y clip, every free-run prediction finite)."""
+    L = model.max_lag + 1
+    clip, ok = 0, True
+    for U, Y, _ in recs:
+        if not np.all(np.isfinite(Y[:L])):
+            continue
+        P, c = free_run(model, U, Y)
+        clip += c
+        ok = ok and bool(np.all(np.isfinite(P)))
+    return clip, ok
+
+
 def _rows(n: int) -> np.ndarray:
     """Rows of the normal equations: all, or ``NORMAL_ROWS`` evenly strided ones (the cost of
     every trial is always the full simulation error; only the Gauss–Newton matrix is sampled)."""
@@ -411,5 +459,4 @@ def free_run(model, U, Y) -> tuple[np.ndarray, int]:
 
 def free_run_clip_count(model, recs) -> int:
     """How many free-run predictions over ``recs`` the y clip held (0 = the guard never acted)."""
-    L = model.max_lag + 1
-    return sum(free_run(model, U, Y)[1] for U, Y, _ in recs if np.all(np.isfinite(Y[:L])))
+    return _guard(model, recs)[0]
