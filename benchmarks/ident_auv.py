@@ -10,7 +10,9 @@ Protocol (fixed before the run, the same for every data set)
 -------------------------------------------------------------
 * HNFN = the default of ``hnfn-auv identify`` (``identify_log``): linear ARX backbone + HNFN
   residual, lags 1..4, residual candidates (fitted on one-step, SSPM-fed and free-run
-  regressors) per output and a short simulation-error training of the best candidates, all
+  regressors) per output, each candidate also after simulation-error training (windows of 10,
+  40, 160 samples, then the free run, with the stability guard, ``simerror.train_schedule``;
+  within a fixed compute budget, ``crossval.CV_TRAIN_BUDGET``), all
   chosen by blocked cross-validation over the estimation record (``crossval.select_cv``: 4
   contiguous folds, free-run score on the held block, never worse than ARX per output in CV,
   1-SE rule toward fewer parameters; the model returned is fitted on set 1). For our plant
