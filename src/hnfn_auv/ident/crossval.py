@@ -43,11 +43,15 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from hnfn_auv.ident.identifier import LAG_RANGE, RESIDUAL_FEEDS, SELECTION_MODE, SELECTION_ROWS, SELECTION_TOLERANCE, _pooled
+from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
+                                       SELECTION_TOLERANCE, _pooled)
 
-__all__ = ["CV_FOLDS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "blocked_folds", "select_cv"]
+__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "blocked_folds", "select_cv"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
+CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
+CV_WINDOWS: tuple = (10, 40)  # the short training: windows of these lengths, rows thinned, on each fold's training records
+SHORT, SCHEDULE = 1, 2   # the two trainings in the selection: short (CV_WINDOWS), the whole schedule (simerror.TRAIN_STAGES)
 # simulation-error training in the selection: at most this many training-record rows × sub-models,
 # summed over the folds and the trained candidates (the best pure backbone is always trained)
 # [choice: a compute budget, the same for every data set; a one-output record of a few thousand
@@ -100,7 +104,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
 
 def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
     from hnfn_auv.ident.arx import ARXModel
-    from hnfn_auv.ident.simerror import supports, train_schedule
+    from hnfn_auv.ident.simerror import supports, train_schedule, train_simulation_error
 
     say = progress or (lambda msg: None)
     U1, Y1, U2, Y2 = (list(x) if isinstance(x, (list, tuple)) else [x] for x in (U1, Y1, U2, Y2))
@@ -153,7 +157,14 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
             apply(m, lg.options[i], combo)
             if trained:
                 m = copy.deepcopy(m)
-                m.sim_training_ = {"stages": train_schedule(m, pieces(m, fl[i]["train"]), max_rows=SELECTION_ROWS)}
+                tr = pieces(m, fl[i]["train"])
+                if trained == SHORT:  # no acceptance test inside
+                    for w in CV_WINDOWS:
+                        train_simulation_error(m, tr, w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
+                    m._pack()
+                    m.sim_training_ = {"stages": [{"window": w, "kept": True} for w in CV_WINDOWS]}
+                else:
+                    m.sim_training_ = {"stages": train_schedule(m, tr, max_rows=SELECTION_ROWS)}
                 out.append(m)
             E[i] = m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd)
         return E, out
@@ -163,14 +174,14 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
         return float(np.mean(per_fold)), per_fold, np.mean(E, axis=0)
 
     pool: dict = {}  # (key, combo, trained) -> E
-    last_trained: dict = {}  # (key, combo) -> the trained model of the last fold
+    last_trained: dict = {}  # (key, combo, training) -> the trained model of the last fold
 
     def add(key, combo, trained=False):
         if (key, combo, trained) not in pool:
             E, ms = evaluate(key, combo, trained)
             pool[(key, combo, trained)] = E
             if trained:
-                last_trained[(key, combo)] = ms[-1]
+                last_trained[(key, combo, trained)] = ms[-1]
         return pool[(key, combo, trained)]
 
     # 2. the reference: ARX of the order ARXModel.select picks = the pure backbone of that lag
@@ -198,11 +209,18 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
                     best, cur_sc = c, sc
             if best is not None:
                 cur = best
-    # 4. every candidate of the search also after simulation-error training: the best pure
-    #    backbone first, then the others by CV score as fitted, within the compute budget
+    # 4. simulation-error training: (a) the best candidates as fitted and the best pure backbone
+    #    after the short training; (b) every candidate of the search after the whole schedule,
+    #    the best pure backbone first, then feed by feed, within the compute budget
     if all(supports(lg.models[0]) for lg in fitted.values()):
         ranked = sorted((k for k in pool if np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
+        top = ranked[:CV_TRAIN_TOP]
         pure = [k for k in ranked if k[1] == zero]
+        if pure and pure[0] not in top:
+            top.append(pure[0])
+        for key, combo, _ in top:
+            say(f"lag {key}: short simulation-error training in every fold")
+            add(key, combo, SHORT)
         # the others by feed in turn (pure backbones, one-step, SSPM-fed, free-run fits), each
         # feed's by CV score as fitted: the as-fitted score does not rank across feeds (a fit on
         # the free-run regressors scores worst as fitted and among the best once trained)
@@ -216,8 +234,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
             if spent and spent + cost > CV_TRAIN_BUDGET:
                 break
             spent += cost
-            say(f"lag {key}: simulation-error training in every fold")
-            add(key, combo, True)
+            say(f"lag {key}: simulation-error training (whole schedule) in every fold")
+            add(key, combo, SCHEDULE)
 
     # 5. choice: admissible, lowest CV score, then the 1-SE rule toward fewer parameters
     def n_params(key, combo):
@@ -245,7 +263,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
         key, combo, trained = k
         lab = fitted[key].models[-1].candidate_labels_
         parts = ",".join(lab[i] if i < len(lab) else str(i) for i in combo)
-        return f"lag {key} [{parts}]" + (" +simulation-error" if trained else "")
+        return f"lag {key} [{parts}]" + {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error"}[trained]
 
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
                         "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
@@ -256,7 +274,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
     model = lg.models[-1]
     apply(model, lg.options[-1], combo)
     if trained:
-        model = last_trained[(key, combo)]
+        model = last_trained[chosen]
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
     model.selected_ = {sm.output: ((i - 1) // nf if i else -1) for sm, i in zip(model.submodels, combo)}
@@ -265,12 +283,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds):
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
         "fold_blocks": [{"train": f["train"], "held": f["held"]} for f in fl],
         "best": label(b), "chosen": label(chosen), "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
-        "residual": {sm.output: (lab[i] if i else "none") + (" +simulation-error" if trained else "")
+        "residual": {sm.output: (lab[i] if i else "none") + {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error"}[trained]
                      for sm, i in zip(model.submodels, combo)},
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
     }
-    n_trained = sum(1 for k in pool if k[2])
+    n_trained = sum(1 for k in pool if k[2] == SCHEDULE)
     if trained:
         model.sim_training_ = {"kept": [{"window": st["window"], "method": "gradient", "cv": True} for st in model.sim_training_["stages"]
                                         if st["kept"]], "stages": model.sim_training_["stages"], "candidates_trained": n_trained}
