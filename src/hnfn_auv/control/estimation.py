@@ -42,6 +42,14 @@ behave as without the estimator); with noisy sensors the estimate leans on the m
 - *freeze on saturation*: no adaptation while a command is at its limit (measured: it keeps the
   MPC's model from adapting into a sign-reversed effectiveness in the strong current,
   docs/control.md).
+
+**Water current** (:class:`CurrentEstimator`, ``[current]``): the DVL measures velocity over
+ground, the model knows velocity through still water. A Kalman filter on the NED current reads
+the over-ground sway against a free-running copy of the model; while the estimate is significant
+(:func:`current_switch_rule`) the controller's model observes sway and heave through the water.
+**Fallback** (:meth:`ControllerEstimation.prediction`): outside the velocities the model was
+trained on, the controllers plan with the measured velocities held (docs/control.md, "Model-based
+control in a strong current").
 """
 
 from __future__ import annotations
@@ -56,7 +64,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from hnfn_auv.vehicle.sensors import MEAS_INDEX, NU_NAMES
 
 __all__ = ["EstimatorSettings", "ModelStateEstimator", "AdaptationGuard", "ControllerEstimation", "STATE_NAMES", "kf_step",
-           "parameter_blocks", "switch_rule"]
+           "parameter_blocks", "switch_rule", "CurrentSettings", "CurrentEstimator", "current_switch_rule", "body_from_ned"]
 
 #: the estimated channels, in the estimator's state order
 STATE_NAMES = NU_NAMES + ("phi", "theta", "psi")
@@ -448,6 +456,256 @@ def switch_rule(noise_std: np.ndarray, active: bool, threshold_deg: float) -> bo
     return sd > threshold_deg
 
 
+# ----------------------------------------------------------------------------- water current
+
+
+class CurrentSettings(BaseModel):
+    """The ``[current]`` table of a model-based controller file (:class:`CurrentEstimator`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool | Literal["auto"] = Field(
+        "auto", description="estimate the water current and feed the model water-relative velocities (false: never; "
+        "auto: only while the estimated current is significant, current_switch_rule)")
+    threshold_m_s: float = Field(
+        0.0, ge=0, description="auto: on while |current| exceeds this (m/s) and is significant; off below 0.8 of it. "
+        "0: the half-width of the sway range the model was trained on (a current below it keeps the crabbing "
+        "vehicle's over-ground sway inside the model's domain)")
+    significance: float = Field(3.0, gt=0, description="auto: the estimate must also differ from zero by this many of its "
+                                "own std (Mahalanobis distance)")
+    drift_m_s: float = Field(0.1, gt=0, description="random walk of the current: this much change (m/s) ...")
+    drift_time_s: float = Field(600.0, gt=0, description="... over this time (s); [choice: a tidal current's rate of change]")
+    prior_m_s: float = Field(0.5, gt=0, description="prior std of each horizontal component (m/s)")
+    noise_time_s: float = Field(30.0, gt=0, description="time constant (s) of the innovations' variance estimate")
+    applied: tuple[Literal["u", "v", "w"], ...] = Field(
+        ("v", "w"), min_length=1, description="body velocities fed to the model through the water (the others over ground) "
+        "[choice: not the surge — on the first leg the along-track component is not yet observed, and a vehicle "
+        "holding its ground speed upstream flies faster through the water than the model was trained on]")
+    channels: tuple[Literal["u", "v", "w"], ...] = Field(
+        ("v",), min_length=1, description="body velocities whose innovations measure the current [choice: sway only; "
+        "surge responds to a velocity offset on the time scale of minutes, so its innovation says little about the "
+        "current and much about the surge model's error]")
+
+
+def body_from_ned(phi: float, theta: float, psi: float) -> np.ndarray:
+    """R(Θ)ᵀ (3, 3): body-frame components of a NED vector (zyx Euler angles)."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    R = np.array([[cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st],
+                  [sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf],
+                  [-st, ct * sf, ct * cf]])
+    return R.T
+
+
+_I_UVW = np.array([MEAS_INDEX[n] for n in ("u", "v", "w")], dtype=np.int64)
+_I_NU6 = np.array([MEAS_INDEX[n] for n in NU_NAMES], dtype=np.int64)
+_I_ANG = np.array([MEAS_INDEX[n] for n in ("phi", "theta", "psi")], dtype=np.int64)
+
+
+def current_switch_rule(c: np.ndarray, P: np.ndarray, active: bool, threshold: float, significance: float) -> bool:
+    """``enabled = "auto"``: on once |ĉ| exceeds ``threshold`` and ĉ differs from zero by
+    ``significance`` of its own std (Mahalanobis distance √(ĉᵀ P⁻¹ ĉ): a component not yet
+    observed, e.g. the along-track one before the first turn, does not hold the switch back);
+    off again below 0.8 ``threshold`` (hysteresis)."""
+    mag = math.hypot(float(c[0]), float(c[1]))
+    if active:
+        return mag > 0.8 * threshold
+    if mag <= threshold:
+        return False
+    try:
+        d2 = float(c @ np.linalg.solve(P, c))
+    except np.linalg.LinAlgError:
+        return False
+    return d2 > significance ** 2
+
+
+@njit(cache=True)
+def current_filter_step(y, fresh, t, pred, has_pred, iang, iuvw, inu, rows, c, P, mz, st, q_rate, noise_time, dt, r_floor,
+                        o_k, nu_w):
+    """One sample of :class:`CurrentEstimator` in place: at a fresh DVL reading (``fresh`` at
+    ``iuvw``) with a water-model prediction ``pred`` (6,), the Kalman update of c (2,), P (2, 2)
+    from the sway (``rows`` of u, v, w) measurement z = ν_m − ν̂_r, H = [R(Θ)ᵀ]_rows, the residuals'
+    variance a bias-corrected EWMA (``mz``, weight ``st[0]``; floor ``r_floor``); ``st[1]`` the
+    time of the last reading, ``st[2]`` whether there was one. Fills ``o_k`` (3,) = R(Θ)ᵀ c and the
+    water model's inputs ``nu_w`` (6,): measured where fresh, the surge corrected by ``o_k``, sway
+    and heave NaN (its own). Returns 1 when the filter updated."""
+    cf, sf = math.cos(y[iang[0]]), math.sin(y[iang[0]])
+    ct, stt = math.cos(y[iang[1]]), math.sin(y[iang[1]])
+    cp, sp = math.cos(y[iang[2]]), math.sin(y[iang[2]])
+    Rt = np.empty((3, 2))  # body (u, v, w) from NED (N, E)
+    Rt[0, 0], Rt[0, 1] = cp * ct, sp * ct
+    Rt[1, 0], Rt[1, 1] = -sp * cf + cp * stt * sf, cp * cf + sf * stt * sp
+    Rt[2, 0], Rt[2, 1] = sp * sf + cp * cf * stt, -cp * sf + stt * sp * cf
+    dvl = True
+    for j in range(3):
+        if not fresh[iuvw[j]] or not np.isfinite(y[iuvw[j]]):
+            dvl = False
+    updated = 0
+    if dvl and has_pred:
+        gap = dt if st[2] == 0.0 else max(t - st[1], dt)
+        nr = rows.shape[0]
+        H = np.empty((nr, 2))
+        r = np.empty(nr)
+        a = min(1.0, gap / noise_time)
+        st[0] = (1.0 - a) * st[0] + a
+        for i in range(nr):
+            j = rows[i]
+            H[i, 0], H[i, 1] = Rt[j, 0], Rt[j, 1]
+            r[i] = y[iuvw[j]] - pred[j] - (H[i, 0] * c[0] + H[i, 1] * c[1])
+            mz[i] = (1.0 - a) * mz[i] + a * r[i] * r[i]
+        q = q_rate * gap
+        Pm = P.copy()
+        Pm[0, 0] += q
+        Pm[1, 1] += q
+        HP = H @ Pm
+        S = HP @ H.T
+        for i in range(nr):
+            S[i, i] += max(mz[i] / st[0], r_floor[rows[i]])
+        K = np.linalg.solve(S, HP).T  # P Hᵀ S⁻¹ (S symmetric)
+        c += K @ r
+        Pn = Pm - K @ HP
+        P[0, 0], P[1, 1] = Pn[0, 0], Pn[1, 1]
+        P[0, 1] = P[1, 0] = 0.5 * (Pn[0, 1] + Pn[1, 0])
+        updated = 1
+    if dvl:
+        st[1] = t
+        st[2] = 1.0
+    for j in range(3):
+        o_k[j] = Rt[j, 0] * c[0] + Rt[j, 1] * c[1]
+    for j in range(6):
+        nu_w[j] = y[inu[j]] if fresh[inu[j]] else np.nan
+    nu_w[0] -= o_k[0]
+    nu_w[1] = np.nan
+    nu_w[2] = np.nan
+    return updated
+
+
+class CurrentEstimator:
+    """The horizontal water current in NED, c = (c_N, c_E), estimated through the controller's own model.
+
+    The plant's velocities, and what the DVL measures (bottom track), are over ground, ν = ν_r +
+    R(Θ)ᵀ c; the identified model knows only motion through still water (it was trained there).
+    A copy of the model as identified (not adapted; the *water model*) simulates the vehicle's
+    sway through the water: every sample it is fed the applied commands, the measured rates
+    (p, q, r: a uniform current does not change them) and the surge corrected by the estimate,
+    u_m − (R(Θ)ᵀ ĉ)_u, while its sway (and heave) run free — never reset by the DVL, whose sway is
+    over ground. At each fresh DVL reading the sway the DVL measures minus the water model's is
+    the current's cross component at this heading plus the model's error,
+
+        z = v_m − v̂_r = [R(Θ)ᵀ]_v c + e,      [R(Θ)ᵀ]_v ≈ (−sin ψ, cos ψ),
+
+    a linear measurement of c whose direction turns with the heading: the path's turns make both
+    components observable, and a body-fixed error of the model's sway maps into c with a
+    direction that turns too, so it averages out over the legs. A Kalman filter on c, a random
+    walk (``drift_m_s`` per ``drift_time_s``), gives ĉ and its covariance; the measurement's
+    variance is estimated on line (bias-corrected EWMA of the residuals, ``noise_time_s``; floor:
+    the variance of a uniform spread over the trained sway range). [choice: sway only — surge responds to
+    thrust on the time scale of minutes and its model error is as large as the current; the
+    vehicle's own sway through the water is small and well identified]
+    """
+
+    def __init__(self, settings: CurrentSettings, dt: float, state_lo: np.ndarray, state_hi: np.ndarray):
+        self.settings = settings
+        self.dt = float(dt)
+        self.lo = np.asarray(state_lo, dtype=float)[:3]
+        self.hi = np.asarray(state_hi, dtype=float)[:3]
+        sway = 0.5 * float(self.hi[1] - self.lo[1])
+        self.threshold = float(settings.threshold_m_s if settings.threshold_m_s > 0 else sway)
+        self._rows = np.array([("u", "v", "w").index(c) for c in settings.channels], dtype=np.int64)
+        self._applied = np.array([n in settings.applied for n in ("u", "v", "w")], dtype=float)
+        self._q_rate = settings.drift_m_s ** 2 / settings.drift_time_s  # random walk's variance per second
+        self._all_fresh = np.ones(12, dtype=np.bool_)
+        self._nan6 = np.full(6, np.nan)
+        self._zero3 = np.zeros(3)
+        #: floor of the residuals' variance: the variance of a uniform spread over the trained range
+        #: [choice: the model's sway error is taken as no smaller than the sway it was trained on;
+        #: a smaller floor let the filter read the along-track component from the few degrees of
+        #: heading wander on a straight leg (a floor of (a tenth of the half-width)²: |ĉ| up to 0.32 m/s
+        #: in still water and a switch-on, on the replayed nominal log of tests/test_current_estimate.py)]
+        self._r_floor = (0.5 * (self.hi - self.lo)) ** 2 / 3.0
+        self.model = None
+        self.reset()
+
+    def bind(self, template) -> None:
+        """The water model: a fresh on-line copy of the model as identified (``CoupledIdentifier``)."""
+        from hnfn_auv.ident.identifier import OnlineIdentifier
+
+        self.model = OnlineIdentifier(template.copy())
+
+    def reset(self) -> None:
+        self.c = np.zeros(2)
+        self.P = np.eye(2) * self.settings.prior_m_s ** 2
+        self._mz = np.zeros(self._rows.size)
+        self._st = np.zeros(3)  # the residual EWMA's weight, the last DVL reading's time, whether there was one
+        self._o_k = np.zeros(3)
+        self._nu_w = np.zeros(6)
+        self._pending: tuple | None = None  # this sample's water-model inputs until the command is known
+        self._started = False
+        self.active = self.settings.enabled is True
+        self.switch_ons = 0
+        self.active_samples = 0
+        self.updates = 0
+        self.o = np.zeros(3)
+        if self.model is not None:
+            self.bind(self.model.model)
+
+    def offset(self) -> np.ndarray:
+        """o (3,): the body-frame current (u, v, w) subtracted from the measured velocities (zeros while off)."""
+        return self.o
+
+    def update(self, y: np.ndarray, fresh: np.ndarray, t: float, aux_index: np.ndarray) -> np.ndarray:
+        """One sample before the controller's model observes it: the filter update (at a fresh DVL
+        reading, compiled :func:`current_filter_step`) and the switch. Returns y (12,) with the
+        ``applied`` velocities water-relative by the estimate while on (``y`` itself while off)."""
+        s = self.settings
+        y = np.asarray(y, dtype=float)
+        fresh = np.asarray(fresh, dtype=np.bool_) if np.shape(fresh) == (12,) else self._all_fresh
+        wm = self.model
+        has = wm is not None and wm.has_state
+        pred = wm.prediction if has else self._nan6
+        self.updates += current_filter_step(y, fresh, float(t), pred, has, _I_ANG, _I_UVW, _I_NU6, self._rows, self.c, self.P,
+                                            self._mz, self._st, self._q_rate, s.noise_time_s, self.dt, self._r_floor,
+                                            self._o_k, self._nu_w)
+        if s.enabled == "auto":
+            was = self.active
+            self.active = current_switch_rule(self.c, self.P, was, self.threshold, s.significance)
+            if self.active and not was:
+                self.switch_ons += 1
+        if wm is not None and not self._started and np.all(np.isfinite(y[_I_NU6])):
+            # the water model starts from the measurement, its sway and heave at rest (the prior)
+            y0 = y[_I_NU6].copy()
+            y0[1:3] = 0.0
+            wm.reset(y0, y[aux_index] if aux_index.size and np.all(np.isfinite(y[aux_index])) else None)
+            self._started = True
+        a_m = None
+        if aux_index.size:
+            a_m = np.where(fresh[aux_index], y[aux_index], np.nan)
+        self._pending = (self._nu_w.copy(), a_m)
+        if not self.active:
+            self.o = self._zero3
+            return y
+        self.active_samples += 1
+        self.o = self._o_k * self._applied
+        y2 = y.copy()
+        y2[_I_UVW] -= self.o
+        return y2
+
+    def set_command(self, tau: np.ndarray) -> None:
+        """The applied command (identifier order): the water model steps with this sample's inputs."""
+        if self.model is None or self._pending is None:
+            return
+        nu, a_m = self._pending
+        self.model.step(np.asarray(tau, dtype=float), nu, a_meas=a_m, adapt=False, sensitivity=False)
+        self._pending = None
+
+    def stats(self) -> dict[str, Any]:
+        return {"current_switch_ons": self.switch_ons, "current_active_samples": self.active_samples,
+                "current_estimate_ne": [float(self.c[0]), float(self.c[1])],
+                "current_std": math.sqrt(max(float(np.max(np.linalg.eigvalsh(self.P))), 0.0)),
+                "current_threshold": self.threshold, "current_updates": self.updates}
+
+
 class ControllerEstimation:
     """What a model-based controller adds for the estimator and the adaptation guard: replace the
     measurement by the estimate before the controller uses it, and gate the identifier's learning.
@@ -458,9 +716,23 @@ class ControllerEstimation:
     only where the guard allows, then leaks and projects its parameters.
     """
 
-    def __init__(self, settings: EstimatorSettings, dt: float, input_range: np.ndarray | None = None):
+    def __init__(self, settings: EstimatorSettings, dt: float, input_range: np.ndarray | None = None,
+                 current: CurrentSettings | None = None, state_domain: tuple[np.ndarray, np.ndarray] | None = None,
+                 fallback: bool = True):
         self.settings = settings
+        #: outside the model's velocity range, plan with the measured velocities held (:meth:`prediction`)
+        self.fallback = bool(fallback)
         self.dt = float(dt)
+        #: the body velocities' range the model was trained on (lo, hi), (6,) each, NU_NAMES order
+        self.state_lo, self.state_hi = (np.full(6, -np.inf), np.full(6, np.inf)) if state_domain is None else state_domain
+        #: the water-current estimate (:class:`CurrentEstimator`), or None when disabled (or the model reads no velocity)
+        self.current = (CurrentEstimator(current, dt, self.state_lo, self.state_hi)
+                        if current is not None and current.enabled is not False and np.all(np.isfinite(self.state_hi[:3])) else None)
+        self._o6 = np.zeros(6)
+        self.outside_domain = 0
+        self.at_domain_limit = 0
+        self.outside = False
+        self.fallback_samples = 0
         self.estimator = ModelStateEstimator(settings, dt, input_range) if settings.enabled else None
         #: ``enabled = "auto"``: the filter always runs (its noise estimates too); its estimate is used
         #: only while ``active`` (switch_rule)
@@ -478,6 +750,14 @@ class ControllerEstimation:
     def reset(self, predictor) -> None:
         if self.estimator is not None:
             self.estimator.reset()
+        if self.current is not None:
+            self.current.bind(predictor.template)
+            self.current.reset()
+        self._o6 = np.zeros(6)
+        self.outside_domain = 0
+        self.at_domain_limit = 0
+        self.outside = False
+        self.fallback_samples = 0
         self.active = self.estimator is not None and not self.auto
         self.active_samples = 0
         self.guard = None
@@ -491,7 +771,7 @@ class ControllerEstimation:
         from hnfn_auv.control.base import Measurement
 
         oid = predictor.online
-        prior = oid.prediction if oid._has_prev else None
+        prior = self.over_ground(oid.prediction) if oid._has_prev else None
         if self.estimator.nd and oid._has_prev:
             self.estimator.set_input_sensitivity(oid.sensitivity())
         est = self.estimator
@@ -510,10 +790,53 @@ class ControllerEstimation:
         self.active_samples += 1
         return Measurement(m.t, y2, f2)
 
+    def water_relative(self, m, predictor):
+        """The measurement the model observes: with the current estimate switched on, the body
+        velocities through the water, ν_m − R(Θ)ᵀ ĉ (:class:`CurrentEstimator`); else ``m``."""
+        cur = self.current
+        if cur is not None:
+            from hnfn_auv.control.base import Measurement
+
+            y2 = cur.update(m.y, m.fresh, m.t, predictor._i_aux)
+            self._o6[:3] = cur.offset()
+            if cur.active:
+                m = Measurement(m.t, y2, m.fresh)
+        nu = np.asarray(m.y, dtype=float)[_I_NU6]
+        # outside by more than 3 std of the measurement noise (the on-line estimate): a noisy
+        # reading near the edge is not a state outside the range
+        margin = 3.0 * self.estimator.noise_std[:6] if self.estimator is not None else 0.0
+        self.outside = bool(np.any((nu < self.state_lo - margin) | (nu > self.state_hi + margin)))
+        self.outside_domain += int(self.outside)
+        return m
+
+    def prediction(self, nu_hat: np.ndarray, m) -> np.ndarray:
+        """The body velocities a controller plans with, (H, 6) over ground: the model's rollout
+        (:meth:`over_ground`), or, while the velocities the model observes lie outside the range it
+        was trained on by more than 3 std of their measurement noise (:attr:`outside`, set by
+        :meth:`water_relative`), the measured velocities held
+        over the horizon — the fallback: there the model's free response is meaningless (its
+        regressors sit at their clip, its predictions at the guard), so the controller runs its own
+        law on a constant-velocity prediction with the last trusted input responses."""
+        if self.outside and self.fallback:
+            self.fallback_samples += 1
+            return np.broadcast_to(np.asarray(m.y, dtype=float)[_I_NU6], nu_hat.shape).copy()
+        return self.over_ground(nu_hat)
+
+    def over_ground(self, nu: np.ndarray) -> np.ndarray:
+        """Body velocities predicted through the water (…, 6) back over ground (the loops' surge is
+        over ground): + R(Θ)ᵀ ĉ, held over a horizon; ``nu`` itself while the current is off."""
+        if self.current is None or not self.current.active:
+            return nu
+        return nu + self._o6
+
     def learn(self, predictor, tau: np.ndarray, cmin: np.ndarray, cmax: np.ndarray) -> None:
         """Feed the identifier the applied command (plus the disturbance estimate, if any)."""
         d = self.disturbance()
         tau_m = tau + d if d.size else tau
+        if self.current is not None:
+            self.current.set_command(tau_m)
+        span = 1e-6 * (cmax - cmin)
+        self.at_domain_limit += int(bool(np.any((tau <= cmin + span) | (tau >= cmax - span))))
         if self.guard is None:
             predictor.learn(tau_m)
             return
@@ -530,4 +853,9 @@ class ControllerEstimation:
             out["estimate_used_samples"] = self.active_samples
         if self.guard is not None:
             out.update({f"adaptation_{k}": v for k, v in self.guard.stats().items()})
+        if self.current is not None:
+            out.update(self.current.stats())
+        out["outside_state_domain_samples"] = self.outside_domain
+        out["fallback_samples"] = self.fallback_samples
+        out["at_command_limit_samples"] = self.at_domain_limit
         return out

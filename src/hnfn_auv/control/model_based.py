@@ -60,7 +60,7 @@ from hnfn_auv.control.base import (
     register_controller_type,
     wrap_pi,
 )
-from hnfn_auv.control.estimation import ControllerEstimation, EstimatorSettings
+from hnfn_auv.control.estimation import ControllerEstimation, CurrentSettings, EstimatorSettings
 from hnfn_auv.control.backbone import BackboneAdaptationSettings
 from hnfn_auv.control.kernels import preview_horizon
 from hnfn_auv.vehicle.sensors import NU_NAMES
@@ -272,6 +272,12 @@ class HNFNPredictor:
             from hnfn_auv.control.backbone import BackboneRLS
 
             self.backbone = BackboneRLS(backbone, self.online.model, self.online.model.dt)
+        #: the offset-free increment offsets (control/backbone.py IncrementOffset), or None
+        self.offset = None
+        if backbone is not None and backbone.offset_outputs:
+            from hnfn_auv.control.backbone import IncrementOffset
+
+            self.offset = IncrementOffset(backbone, self.online.model, self.online.model.dt)
         self._bind()
 
     def _bind(self) -> None:
@@ -281,20 +287,30 @@ class HNFNPredictor:
         self._a0 = np.full(len(self.aux), np.nan)
         if self.backbone is not None:
             self.backbone.bind(self.online)
+        if self.offset is not None:
+            self.offset.bind(self.online)
 
     def input_domain(self) -> tuple[np.ndarray, np.ndarray]:
         """Per identifier input, the range the model was trained on (the normalised regressor's
         clip range ±x_clip, intersected over the sub-models that read the input at any lag);
         outside it the model is flat in that input."""
+        return self._domain(tuple(self.template.input_names))
+
+    def state_domain(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per body velocity (``NU_NAMES``), the range the model was trained on, as for the inputs
+        (infinite for a velocity no sub-model reads)."""
+        return self._domain(NU_NAMES)
+
+    def _domain(self, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
         m = self.template
-        lo = np.full(self.nu, -np.inf)
-        hi = np.full(self.nu, np.inf)
+        lo = np.full(len(names), -np.inf)
+        hi = np.full(len(names), np.inf)
         for sm, mod in zip(m.submodels, m.models_):
             xo, xs = np.ravel(mod.x_offset_), np.ravel(mod.x_scale_)
             for q, r in enumerate(sm.regressors):
                 base = r.split("@", 1)[0]
-                if base in m.input_names and m.x_clip > 0:
-                    i = m.input_names.index(base)
+                if base in names and m.x_clip > 0:
+                    i = names.index(base)
                     lo[i] = max(lo[i], xo[q] - m.x_clip * abs(xs[q]))
                     hi[i] = min(hi[i], xo[q] + m.x_clip * abs(xs[q]))
         return lo, hi
@@ -327,7 +343,9 @@ class HNFNPredictor:
             self._started = True
         self._ym = np.where(fresh[_I_NU], nu, np.nan) if fresh.shape == (12,) else nu.copy()
         self._a0 = np.where(fresh[self._i_aux], a, np.nan) if (self.aux and fresh.shape == (12,)) else a.copy()
-        if self.backbone is not None and self.adapt:  # the backbone learns before this sample's predictions
+        if self.offset is not None and self.adapt:  # the offsets, then the backbone learn before this sample's predictions
+            self.offset.update(self.online, self._ym)
+        if self.backbone is not None and self.adapt:
             self.backbone.update(self.online, self._ym)
         L = self.restart_gain
         if L < 1.0 and self.online.has_state:  # an observer: the model's prediction corrected by L × the innovation
@@ -338,19 +356,21 @@ class HNFNPredictor:
 
     def backbone_stats(self) -> dict[str, Any]:
         """Counts of the backbone adaptation (empty without it)."""
-        return {} if self.backbone is None else self.backbone.stats()
+        return {**({} if self.backbone is None else self.backbone.stats()), **({} if self.offset is None else self.offset.stats())}
 
     def rollout(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ν̂(k+1..k+H) (H, 6) under ``tau`` (H, nu, identifier order), and dν̂(k+1)/dτ(k) (6, nu)
         (:meth:`OnlineIdentifier.rollout` from the observed measurement)."""
-        return self.online.rollout(tau, self._y0, self._a0)
+        nu, sens = self.online.rollout(tau, self._y0, self._a0)
+        return (nu if self.offset is None else self.offset.correct(nu)), sens
 
     def responses(self, tau: np.ndarray, h: np.ndarray, held: bool = False, G: np.ndarray | None = None,
                   which: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Nominal ν̂ (H, 6) and responses G (H, 6, nu) (:meth:`OnlineIdentifier.responses` from the
         observed measurement). With ``G`` and ``which`` given, only the columns ``which`` are
         recomputed, the others kept (in place)."""
-        return self.online.responses(tau, h, held, self._y0, self._a0, G, which)
+        nu, G = self.online.responses(tau, h, held, self._y0, self._a0, G, which)
+        return (nu if self.offset is None else self.offset.correct(nu)), G
 
     def learn(self, tau: np.ndarray, adapt: bool = True) -> None:
         """Feed the applied command (identifier order) and the observed measurement to the
@@ -450,12 +470,18 @@ class TwoDOFSettings(BaseModel):
     refresh_all: bool = Field(False, description="recompute the response to every input each sample (default: one input per sample, in turn)")
     refresh_period: int = Field(2, ge=1, le=30, description="samples between two refreshes of one input's response (with refresh_all false)")
     stay_in_model_domain: bool = Field(True, description="keep commands inside the input range the model was trained on")
+    domain_margin: float = Field(0.0, ge=0, le=1, description="the model's input range widened by this fraction of the input's "
+                                 "actuator range, away from the range's middle only (with stay_in_model_domain)")
     restart_gain: float = Field(1.0, gt=0, le=1, description="1: restart from the measurement; < 1: the model's prediction "
                                 "corrected by this fraction of the innovation (against sensor noise)")
     model_step_limit: float = Field(MODEL_STEP_LIMIT, gt=0, le=2, description="largest fraction of its one-step error one on-line "
                                     "learning step of the model may remove (OnlineIdentifier.step_limit; the paper's guard: 1)")
     estimator: EstimatorSettings = Field(default_factory=EstimatorSettings,
                                          description="state estimate and adaptation guard (control/estimation.py)")
+    current: CurrentSettings = Field(default_factory=CurrentSettings,
+                                     description="water-current estimate: the model fed water-relative velocities (control/estimation.py)")
+    domain_fallback: bool = Field(True, description="outside the velocities the model was trained on, plan with the measured "
+                                  "velocities held instead of the model's free response (ControllerEstimation.prediction)")
     backbone: BackboneAdaptationSettings = Field(default_factory=BackboneAdaptationSettings,
                                                  description="RLS adaptation of the model's backbone (control/backbone.py)")
 
@@ -508,13 +534,20 @@ class _ModelBased:
         dlo, dhi = self.predictor.input_domain()
         self.cmin, self.cmax = self.umin.copy(), self.umax.copy()
         if self.settings.stay_in_model_domain:
-            lo, hi = np.maximum(self.umin, dlo), np.minimum(self.umax, dhi)
+            # the margin widens an end only away from the middle of the actuator range (larger
+            # commands, which a weaker or heavier plant needs), never towards it (smaller ones, e.g.
+            # reverse thrust, than the model was trained on) [choice, docs/control.md]
+            pad = self.settings.domain_margin * self.urange
+            amid = 0.5 * (self.umin + self.umax)
+            lo = np.maximum(self.umin, np.where(dlo < amid, dlo - pad, dlo))
+            hi = np.minimum(self.umax, np.where(dhi > amid, dhi + pad, dhi))
             ok = lo < hi
             self.cmin[ok], self.cmax[ok] = lo[ok], hi[ok]
         #: first command / plan: the middle of the model's input range (its training data), within the limits
         mid = np.where(np.isfinite(dlo) & np.isfinite(dhi), 0.5 * (dlo + dhi), 0.5 * (self.umin + self.umax))
         self.u_start = np.clip(mid, self.cmin, self.cmax)
-        self.estimation = ControllerEstimation(self.settings.estimator, self.dt, self.urange)
+        self.estimation = ControllerEstimation(self.settings.estimator, self.dt, self.urange, self.settings.current,
+                                               self.predictor.state_domain(), self.settings.domain_fallback)
 
     def __setstate__(self, d):  # unpickled: as after reset() (the model as loaded)
         self.__dict__.update(d)
@@ -565,7 +598,7 @@ class _ModelBased:
         L = self.settings.restart_gain
         if L < 1.0:
             if self._zf is not None and self.predictor.online.has_state:
-                w_pred = C @ self.predictor.online.prediction
+                w_pred = C @ self.estimation.over_ground(self.predictor.online.prediction)
                 w0 = w_pred + L * (w0 - w_pred)
                 for l in (1, 2):
                     zp = self._zf[l] + 0.5 * self.dt * (self._wf[l] + w0[l])
@@ -643,7 +676,7 @@ class HNFN2DOF(_ModelBased):
     def step(self, measurement: Measurement, reference: Reference, dt: float) -> np.ndarray:
         pr = self.predictor
         measurement = self.estimation.measurement(measurement, pr)  # the state estimate (raw if disabled)
-        pr.observe(measurement)
+        pr.observe(self.estimation.water_relative(measurement, pr))  # the model: velocities through the water
         mc = self._m
         m = int(mc.max())
         z0, w0, C = self._loops_now(measurement, reference)
@@ -652,6 +685,7 @@ class HNFN2DOF(_ModelBased):
         d = self.estimation.disturbance()
         self._held[:] = tau0 + d if d.size else tau0  # the model is fed command + disturbance estimate
         nu_hat, G = pr.responses(self._held, self._fd_step(tau0), held=True, G=self._G, which=self._which())
+        nu_hat = self.estimation.prediction(nu_hat, measurement)  # over ground; measured, held, outside the model's domain
         G = self._trusted(G, C)
         vec = self._vec
         vec[0], vec[1], vec[3] = z0, w0, tau0
