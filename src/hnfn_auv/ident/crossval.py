@@ -12,8 +12,10 @@ cross-validation"):
 * **Candidates.** For every lag n (``LAG_RANGE``) the backbone (ARX(n, n) by least squares) and
   the residual HNFN candidates (``RESIDUAL_CANDIDATES`` × ``RESIDUAL_FEEDS``) are fitted in every
   fold on its training records. A candidate assigns one residual option (or none) to every
-  sub-model; they are searched greedily output by output from the pure backbone. Every
-  candidate of that search also competes after **simulation-error training**
+  sub-model; they are searched greedily output by output from the pure backbone. The
+  ``CV_TRAIN_TOP`` best candidates as fitted and the best pure backbone also compete after a
+  short training (Levenberg–Marquardt on windows of ``CV_WINDOWS`` samples, no acceptance test
+  inside), and every candidate of the search also after **simulation-error training**
   (:func:`~hnfn_auv.ident.simerror.train_schedule`: Levenberg–Marquardt of the backbone and the
   residual's consequents jointly on windows that grow to the free run, ``TRAIN_STAGES``, with the
   stability guard), in every fold on its training records: the best pure backbone first, then
