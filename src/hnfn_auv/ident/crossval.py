@@ -12,9 +12,14 @@ cross-validation"):
   the residual HNFN candidates (``RESIDUAL_CANDIDATES`` × ``RESIDUAL_FEEDS``) are fitted in every
   fold on its training records. A candidate assigns one residual option (or none) to every
   sub-model; they are searched greedily output by output from the pure backbone. The
-  ``CV_TRAIN_TOP`` best candidates and the best pure backbone also compete after a short
-  simulation-error training (Levenberg–Marquardt on windows of ``CV_WINDOWS`` samples, in every
-  fold on its training records, no acceptance test inside).
+  ``CV_TRAIN_TOP`` best candidates as fitted and the best pure backbone also compete after a
+  short training (Levenberg–Marquardt on windows of ``CV_WINDOWS`` samples, no acceptance test
+  inside), and every candidate of the search also after **simulation-error training**
+  (:func:`~hnfn_auv.ident.simerror.train_schedule`: Levenberg–Marquardt of the backbone and the
+  residual's consequents jointly on windows that grow to the free run, ``TRAIN_STAGES``, with the
+  stability guard), in every fold on its training records: the best pure backbone first, then
+  the others feed by feed in turn, each feed's by CV score as fitted, within a fixed compute
+  budget (``CV_TRAIN_BUDGET``).
 * **Score.** Free-run RMSE of every output on the held block, divided by the output's standard
   deviation over the whole estimation record; per fold the root mean square over the outputs;
   the CV score is the mean over the folds. Every candidate, whatever its lag, starts from the
@@ -49,11 +54,17 @@ import numpy as np
 from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled)
 
-__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_MIN_PIECE", "CV_REFIT", "blocked_folds", "select_cv"]
+__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "blocked_folds", "select_cv"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
-CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after simulation-error training [choice: speed budget]
-CV_WINDOWS: tuple = (10, 40)  # that training: windows of these lengths on each fold's training records
+CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
+CV_WINDOWS: tuple = (10, 40)  # the short training: windows of these lengths, rows thinned, on each fold's training records
+SHORT, SCHEDULE = 1, 2   # the two trainings in the selection: short (CV_WINDOWS), the whole schedule (simerror.TRAIN_STAGES)
+# simulation-error training in the selection: at most this many training-record rows × sub-models,
+# summed over the folds and the trained candidates (the best pure backbone is always trained)
+# [choice: a compute budget, the same for every data set; a one-output record of a few thousand
+# samples trains every candidate, the 10 000-sample three-output speed log only a few]
+CV_TRAIN_BUDGET = 150_000
 CV_REFIT = True          # the model returned: the chosen structure refitted on the whole estimation record (sets 1 + 2) [choice: measured 2026-12-16, docs/benchmarks.md]
 CV_MIN_PIECE = 20        # a training piece or held block shorter than this (samples) is not used
 
@@ -78,14 +89,19 @@ def blocked_folds(n1s: Sequence[int], n2s: Sequence[int], k: int = CV_FOLDS) -> 
     return [f for f in folds if f["train"] and f["held"]]
 
 
-def _train(m, recs) -> None:
-    """The short simulation-error training of a candidate on ``recs`` (in every fold on its
-    training records, and in the final refit on the estimation records)."""
-    from hnfn_auv.ident.simerror import train_simulation_error
+def _train(m, recs, kind=None) -> None:
+    """Simulation-error training of a candidate on ``recs`` (in every fold on its training records,
+    and in the final refit on the estimation records): ``SHORT`` the short training (windows
+    ``CV_WINDOWS``, no acceptance test inside), ``SCHEDULE`` the whole schedule with its guard."""
+    from hnfn_auv.ident.simerror import train_schedule, train_simulation_error
 
-    for w in CV_WINDOWS:
-        train_simulation_error(m, recs, w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
-    m._pack()
+    if (kind or SHORT) == SHORT:
+        for w in CV_WINDOWS:
+            train_simulation_error(m, recs, w, SELECTION_LM_ITERATIONS, max_rows=SELECTION_ROWS)
+        m._pack()
+        m.sim_training_ = {"stages": [{"window": w, "kept": True} for w in CV_WINDOWS]}
+    else:
+        m.sim_training_ = {"stages": train_schedule(m, recs, max_rows=SELECTION_ROWS)}
 
 
 def _within_one_se(fold_scores: dict) -> list:
@@ -117,7 +133,14 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     ``factory(n)`` makes an unfitted backbone-family identifier of lag n; ``U1, Y1, U2, Y2`` are
     lists of records, ``U1[r]``/``U2[r]`` the contiguous set-1 / set-2 parts of record r.
     Returns ``(model, tried)``: the chosen structure fitted on the estimation records (``refit``,
-    default ``CV_REFIT``; else on set 1, the last fold) and the CV record of every candidate."""
+    default ``CV_REFIT``; else on set 1, the last fold) and the CV record of every candidate.
+    from hnfn_auv.hnfn.model import _one_blas_thread
+
+    with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
+        return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit)
+
+
+def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
@@ -173,7 +196,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
             apply(m, lg.options[i], combo)
             if trained:
                 m = copy.deepcopy(m)
-                _train(m, pieces(m, fl[i]["train"]))
+                _train(m, pieces(m, fl[i]["train"]), trained)
                 out.append(m)
             E[i] = m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd, n_initial=start)
         return E, out
@@ -183,14 +206,14 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         return float(np.mean(per_fold)), per_fold, np.mean(E, axis=0)
 
     pool: dict = {}  # (key, combo, trained) -> E
-    last_trained: dict = {}  # (key, combo) -> the trained model of the last fold
+    last_trained: dict = {}  # (key, combo, training) -> the trained model of the last fold
 
     def add(key, combo, trained=False):
         if (key, combo, trained) not in pool:
             E, ms = evaluate(key, combo, trained)
             pool[(key, combo, trained)] = E
             if trained:
-                last_trained[(key, combo)] = ms[-1]
+                last_trained[(key, combo, trained)] = ms[-1]
         return pool[(key, combo, trained)]
 
     # 2. the reference and the ARX baseline: ARX(n, n) = the pure backbone of lag n, n chosen by the
@@ -224,16 +247,33 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
                     best, cur_sc = c, sc
             if best is not None:
                 cur = best
-    # 4. the best candidates as fitted and the best pure backbone, after simulation-error training
-    if all(supports(lg.models[0]) for lg in fitted.values()) and CV_WINDOWS:
+    # 4. simulation-error training: (a) the best candidates as fitted and the best pure backbone
+    #    after the short training; (b) every candidate of the search after the whole schedule,
+    #    the best pure backbone first, then feed by feed, within the compute budget
+    if all(supports(lg.models[0]) for lg in fitted.values()):
         ranked = sorted((k for k in pool if np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
         top = ranked[:CV_TRAIN_TOP]
         pure = [k for k in ranked if k[1] == zero]
         if pure and pure[0] not in top:
             top.append(pure[0])
         for key, combo, _ in top:
-            say(f"lag {key}: simulation-error training in every fold")
-            add(key, combo, True)
+            say(f"lag {key}: short simulation-error training in every fold")
+            add(key, combo, SHORT)
+        # the others by feed in turn (pure backbones, one-step, SSPM-fed, free-run fits), each
+        # feed's by CV score as fitted: the as-fitted score does not rank across feeds (a fit on
+        # the free-run regressors scores worst as fitted and among the best once trained)
+        nf = len(RESIDUAL_FEEDS)
+        group = lambda k: next(((i - 1) % nf + 1 for i in k[1] if i), 0)  # noqa: E731
+        queues = [[k for k in ranked if group(k) == g and k not in pure[:1]] for g in range(nf + 1)]
+        order = pure[:1] + [q[i] for i in range(max(map(len, queues))) for q in queues if i < len(q)]
+        spent = 0
+        for key, combo, _ in order:
+            cost = sum(sum(b - a for _, a, b in f["train"]) for f in fl) * n_sub
+            if spent and spent + cost > CV_TRAIN_BUDGET:
+                break
+            spent += cost
+            say(f"lag {key}: simulation-error training (whole schedule) in every fold")
+            add(key, combo, SCHEDULE)
 
     # 5. choice: the admissible candidate with the lowest CV score
     def n_params(key, combo):
@@ -255,7 +295,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         key, combo, trained = k
         lab = fitted[key].models[-1].candidate_labels_
         parts = ",".join(lab[i] if i < len(lab) else str(i) for i in combo)
-        return f"lag {key} [{parts}]" + (" +simulation-error" if trained else "")
+        return f"lag {key} [{parts}]" + {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error"}[trained]
 
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
                         "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
@@ -266,7 +306,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     model = lg.models[-1]
     apply(model, lg.options[-1], combo)
     if trained:
-        model = last_trained[(key, combo)]
+        model = last_trained[chosen]
     if refit:  # the chosen structure refitted on the whole estimation record of every experiment
         say(f"lag {key}: the chosen structure refitted on the whole estimation record")
         m = factory(key)
@@ -276,7 +316,7 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         if all(i < len(o) for i, o in zip(combo, opts)):
             apply(m, opts, combo)
             if trained:
-                _train(m, recs)
+                _train(m, recs, trained)
             model = m
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
@@ -286,12 +326,17 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
         "fold_blocks": [{"train": f["train"], "held": f["held"]} for f in fl],
         "best": label(b), "chosen": label(chosen), "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
-        "residual": {sm.output: (lab[i] if i else "none") + (" +simulation-error" if trained else "")
+        "residual": {sm.output: (lab[i] if i else "none") + {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error"}[trained]
                      for sm, i in zip(model.submodels, combo)},
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
     }
-    model.sim_training_ = {"kept": [{"windows": list(CV_WINDOWS), "method": "gradient", "cv": True}] if trained else []}
+    n_trained = sum(1 for k in pool if k[2] == SCHEDULE)
+    if trained:
+        model.sim_training_ = {"kept": [{"window": st["window"], "method": "gradient", "cv": True} for st in model.sim_training_["stages"]
+                                        if st["kept"]], "stages": model.sim_training_["stages"], "candidates_trained": n_trained}
+    else:
+        model.sim_training_ = {"kept": [], "candidates_trained": n_trained}
     model.lags_tried_ = tried
     model.arx_reference_ = {"na": int(ref_key), "nb": int(ref_key), "lag": ref_key, "rule": "blocked cross-validation, 1-SE",
                             "cv_nrmse": ref.tolist(), "cv_score_by_lag": {str(k): arx_rows[k][0] for k in fitted},
