@@ -74,9 +74,11 @@ def test_every_controller_gets_the_same_tuner_and_budget(monkeypatch):
     monkeypatch.setattr(C, "comparison_objective", fake_objective)
     cfg = C.ComparisonConfig(pop_size=6, generations=4)
     res = C.tune_for_comparison(lambda x: x, np.zeros(2), -np.ones(2), np.ones(2), cfg, name="toy")
-    assert res.n_evals == cfg.evaluations == 30 and len(seen) == 31  # + the starting point
+    assert res.n_evals == cfg.evaluations == 25 == len(seen)  # CMA-ES: the start + 6 x 4
     assert res.cost < res.initial_cost and res.provenance["tuning_scenario"] == "compare-tuning"
-    assert math.isclose(res.provenance["evaluations"], 30)
+    assert res.provenance["evaluations"] == 25 and res.provenance["search"] == "cma-es"
+    rec = C.tuning_record(res)
+    assert len(rec["history"]) == 25 and rec["history"][0] == res.initial_cost and min(rec["history"]) == res.cost
 
 
 def test_the_comparisons_cost_scales_pitch_and_yaw_to_the_planned_reference():

@@ -74,7 +74,9 @@ def test_interrupted_run_keeps_finished_stages_and_resume_continues(tmp_path, mo
                     r = e["ratio_to_pid"][m]
                     assert r["mean"] is None or r["ci95"][0] is None or r["ci95"][0] <= r["mean"] <= r["ci95"][1]
     assert comp["nominal"]["pid"]["pitch_rmse_deg"]["mean"] > 0
-    assert res["comparison_details"]["budget"]["evaluations"] == 4
+    tun = res["comparison_details"]["tuning"]
+    assert res["comparison_details"]["budget"]["evaluations"] == 1 == tun["pid"]["evaluations"] == len(tun["pid"]["history"])
+    assert tun["hnfn_fixed"]["evaluations"] == 1 == len(tun["hnfn_fixed"]["history"])
     # the generated controllers can be flown again from their controller files
     from hnfn_auv.control.base import ControllerContext, load_controller
 

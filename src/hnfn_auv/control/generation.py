@@ -438,11 +438,12 @@ def stage2_closed_loop(loops: Sequence[LoopParams], make: Callable[[list[LoopPar
     lo, hi = stage2_bounds(loops, search, de)
     res = tune_controller(lambda z: make(_scaled(loops, z, search)), objective, np.zeros(lo.size), lo, hi, budget,
                           progress=progress, description=description,
-                          method=f"Differential Evolution (DE/rand/1/bin) on the stage-2 '{search}' factors")
+                          method=f"{budget.describe()}, on the stage-2 '{search}' factors")
     new = _scaled(loops, res.x, search)
     info = {"search": search, "dimension": int(lo.size), "cost_stage1": res.initial_cost, "cost_stage2": res.cost,
             "evaluations": res.n_evals, "log_factors": res.x[:3 * len(loops)].tolist(), "z": res.x.tolist(),
-            "objective": description, "provenance": res.provenance}
+            "objective": description, "provenance": res.provenance,
+            "history": [float(v) if math.isfinite(v) else None for v in np.asarray(res.values, dtype=float)]}
     return new, info
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from .base import ControllerContext
 from .pid import PIDAutopilot, pid_from_config
 
-__all__ = ["BOUNDS", "GAIN_NAMES", "TuningBudget", "TuningResult", "config_from_vector", "tune_controller", "tune_pid",
+__all__ = ["BOUNDS", "GAIN_NAMES", "TUNING_METHODS", "TunedController", "TuningBudget", "TuningResult", "config_from_vector", "tune_controller", "tune_pid",
            "vector_from_config", "write_pid_file"]
 
 LOOPS = ("surge", "pitch", "yaw")
@@ -45,13 +45,13 @@ BOUNDS: dict[str, tuple[float, float]] = {
 }
 
 
-def vector_from_config(cfg: Mapping[str, Any]) -> np.ndarray:
-    """log10 of the nine gains of a PID controller config (missing ki/kd -> the lower bound)."""
+def vector_from_config(cfg: Mapping[str, Any], bounds: Mapping[str, tuple[float, float]] = BOUNDS) -> np.ndarray:
+    """log10 of the nine gains of a PID controller config (missing ki/kd -> the lower bound of ``bounds``)."""
     v = []
     for name in GAIN_NAMES:
         loop, g = name.split(".")
         val = float(cfg[loop].get(g, 0.0))
-        v.append(math.log10(max(val, BOUNDS[name][0])))
+        v.append(math.log10(max(val, bounds[name][0])))
     return np.array(v)
 
 
@@ -64,11 +64,22 @@ def config_from_vector(v: np.ndarray, base: Mapping[str, Any]) -> dict[str, Any]
     return cfg
 
 
+TUNING_METHODS = ("cma-es", "de")
+
+
 @dataclass(frozen=True)
 class TuningBudget:
-    """The search every tuned controller gets: DE/rand/1/bin with this population and generations.
+    """The search every tuned controller gets: method, population, generations, seed.
 
-    ``evaluations = pop_size * (generations + 1)`` closed-loop runs (the first population included).
+    ``method``:
+
+    - ``"cma-es"`` (the comparison's): CMA-ES (Hansen's ``cma`` package) in the search box
+      normalised to the unit cube, started at ``x0`` with the step ``sigma0`` (a fraction of each
+      coordinate's range), ``pop_size`` candidates a generation. ``evaluations = 1 + pop_size *
+      generations`` closed-loop runs: ``x0`` and the generations.
+    - ``"de"``: DE/rand/1/bin (:func:`hnfn_auv.hnfn.de.differential_evolution`, F, CR), the first
+      population drawn around ``x0`` with ``init_spread`` and ``x0`` one of its members.
+      ``evaluations = pop_size * (generations + 1)``.
     """
 
     pop_size: int = 16
@@ -77,15 +88,39 @@ class TuningBudget:
     CR: float = 0.9
     init_spread: float = 0.15
     seed: int = 0
+    method: str = "de"
+    sigma0: float = 0.2
+
+    def __post_init__(self):
+        if self.method not in TUNING_METHODS:
+            raise ValueError(f"tuning: unknown method {self.method!r}; expected one of {', '.join(TUNING_METHODS)}")
+        if self.pop_size < (2 if self.method == "cma-es" else 4) or self.generations < 0:
+            raise ValueError(f"tuning: pop_size {self.pop_size} / generations {self.generations} too small for {self.method}")
+        if not 0.0 < self.sigma0 <= 1.0:
+            raise ValueError(f"tuning: sigma0 must be in (0, 1] (a fraction of the search box), got {self.sigma0}")
 
     @property
     def evaluations(self) -> int:
+        if self.method == "cma-es":
+            return 1 + self.pop_size * self.generations
         return self.pop_size * (self.generations + 1)
+
+    def describe(self) -> str:
+        if self.method == "cma-es":
+            return (f"CMA-ES in the normalised search box from the starting point, step {self.sigma0:g} of the box, "
+                    f"{self.pop_size} candidates x {self.generations} generations + the start = {self.evaluations} runs")
+        return (f"Differential Evolution (DE/rand/1/bin, F {self.F:g}, CR {self.CR:g}) around the starting point, "
+                f"population {self.pop_size} x {self.generations + 1} = {self.evaluations} runs")
 
 
 @dataclass
 class TunedController:
-    """What :func:`tune_controller` found: the parameter vector, its cost, the spent budget."""
+    """What :func:`tune_controller` found: the parameter vector, its cost, the spent budget.
+
+    ``values`` is the cost of every closed-loop evaluation in the order they were run (the start
+    first), ``history`` the best cost so far after each (``history[-1] == cost``); ``n_evals`` is
+    how many evaluations were run, counted, not taken from the budget.
+    """
 
     x: np.ndarray
     cost: float
@@ -94,6 +129,56 @@ class TunedController:
     budget: TuningBudget
     history: np.ndarray = field(repr=False)
     provenance: dict[str, Any] = field(default_factory=dict)
+    values: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+
+
+class _EvaluationLog:
+    """Counts and keeps every cost that goes through ``map_fn`` (in the calling process, so the count
+    holds when the evaluations run on an executor)."""
+
+    def __init__(self, map_fn: Callable):
+        self.map_fn = map_fn
+        self.values: list[float] = []
+
+    def map(self, fn: Callable, vectors) -> list[float]:
+        vals = [float(v) for v in self.map_fn(fn, list(vectors))]
+        self.values.extend(vals)
+        return vals
+
+
+def _cma_es(cost: Callable[[np.ndarray], float], x0: np.ndarray, f0: float, lo: np.ndarray, hi: np.ndarray,
+            budget: TuningBudget, map_fn: Callable, progress: Callable[[int, float], None] | None):
+    """CMA-ES over [lo, hi] normalised to the unit cube; the best of every evaluation (x0 included)."""
+    import cma
+
+    span = np.where(hi > lo, hi - lo, 1.0)
+    z0 = (x0 - lo) / span
+    rng = np.random.default_rng(budget.seed)
+    opts = {"bounds": [0.0, 1.0], "popsize": budget.pop_size, "verbose": -9,
+            # the package's own random stream is replaced by ours (seeded, no global numpy state)
+            "seed": np.nan, "randn": lambda *shape: rng.standard_normal(shape),
+            # the budget, not a convergence test, ends the search
+            "tolfun": 0.0, "tolfunhist": 0.0, "tolx": 0.0, "tolflatfitness": 10**9, "tolstagnation": 10**9,
+            "tolupsigma": 1e300, "maxiter": 10**9}
+    es = cma.CMAEvolutionStrategy(z0.tolist(), budget.sigma0, opts)
+    best_x, best_f = x0.copy(), f0
+    history = [best_f]
+    if progress is not None:
+        progress(0, best_f)
+    for g in range(1, budget.generations + 1):
+        zs = [np.clip(np.asarray(z, float), 0.0, 1.0) for z in es.ask()]
+        xs = [lo + span * z for z in zs]
+        vals = np.array(map_fn(cost, xs), dtype=float)
+        vals[~np.isfinite(vals)] = np.inf
+        i = int(np.argmin(vals))
+        if vals[i] < best_f:
+            best_x, best_f = xs[i].copy(), float(vals[i])
+        # CMA-ES ranks the candidates; a run that produced no number is ranked last
+        es.tell(zs, np.where(np.isfinite(vals), vals, 1e30).tolist())
+        history.append(best_f)
+        if progress is not None:
+            progress(g, best_f)
+    return best_x, best_f
 
 
 def tune_controller(
@@ -106,18 +191,20 @@ def tune_controller(
     *,
     progress: Callable[[int, float], None] | None = None,
     description: str = "",
-    method: str = "Differential Evolution (DE/rand/1/bin)",
+    method: str | None = None,
     map_fn: Callable = map,
 ) -> TunedController:
     """Minimise ``objective(build(x))`` over the box [lower, upper] with the given budget.
 
     The one tuner every controller of a comparison goes through: ``build`` turns a parameter vector
     into a controller, ``objective`` flies it (e.g. :func:`hnfn_auv.sim.cost.scenario_objective` on
-    the tuning path with the nominal plant) and returns the cost. The search starts around ``x0``
-    (clipped to the box), whose cost is recorded as ``initial_cost``; exactly ``budget.evaluations``
-    closed-loop runs are spent by DE (plus the one of ``x0``).
+    the tuning path with the nominal plant) and returns the cost. The search starts at ``x0``
+    (clipped to the box), whose cost is recorded as ``initial_cost``; exactly
+    ``budget.evaluations`` closed-loop runs are spent, ``x0``'s included (counted, and checked).
+    The result is never worse than ``x0``. ``method`` is the text recorded as the method
+    (default: the budget's description).
 
-    ``map_fn(cost, vectors)`` evaluates one DE generation (e.g. ``Executor.map_ordered`` of
+    ``map_fn(cost, vectors)`` evaluates one generation (e.g. ``Executor.map_ordered`` of
     :mod:`hnfn_auv.sim.executor` to use every core; ``build`` and ``objective`` must then be
     picklable).
     """
@@ -127,25 +214,36 @@ def tune_controller(
     x0 = np.clip(np.asarray(x0, float), lo, hi)
 
     cost = BuiltCost(build, objective)
-    initial = cost(x0)
-    res = differential_evolution(cost, x0, lo, hi, pop_size=budget.pop_size, generations=budget.generations, F=budget.F,
-                                 CR=budget.CR, init_spread=budget.init_spread, seed=budget.seed, progress=progress,
-                                 map_fn=map_fn)
+    log = _EvaluationLog(map_fn)
+    initial = log.map(cost, [x0])[0]
+    if budget.method == "cma-es":
+        x, fun = _cma_es(cost, x0, initial if math.isfinite(initial) else math.inf, lo, hi, budget, log.map, progress)
+    else:
+        res = differential_evolution(cost, x0, lo, hi, pop_size=budget.pop_size, generations=budget.generations,
+                                     F=budget.F, CR=budget.CR, init_spread=budget.init_spread, seed=budget.seed,
+                                     progress=progress, map_fn=log.map, f0=initial)
+        x, fun = res.x, res.fun
+    values = np.array(log.values, dtype=float)
+    if values.size != budget.evaluations:  # pragma: no cover - a defect of the search, never a silent budget change
+        raise RuntimeError(f"tuning: {values.size} evaluations spent, the budget is {budget.evaluations}")
+    history = np.minimum.accumulate(np.where(np.isfinite(values), values, np.inf))
     prov = {
-        "method": method,
+        "method": method or budget.describe(),
+        "search": budget.method,
         "objective": description,
-        "cost": float(res.fun),
+        "cost": float(fun),
         "initial_cost": initial,
-        "evaluations": int(res.n_evals),
+        "evaluations": int(values.size),
         "pop_size": budget.pop_size,
         "generations": budget.generations,
-        "F": budget.F,
-        "CR": budget.CR,
         "seed": budget.seed,
         "date": _dt.date.today().isoformat(),
     }
-    return TunedController(np.asarray(res.x, float), float(res.fun), initial, int(res.n_evals), budget,
-                           np.asarray(res.history), prov)
+    if budget.method == "cma-es":
+        prov["sigma0"] = budget.sigma0
+    else:
+        prov.update(F=budget.F, CR=budget.CR, init_spread=budget.init_spread)
+    return TunedController(np.asarray(x, float), float(fun), initial, int(values.size), budget, history, prov, values)
 
 
 @dataclass
@@ -201,7 +299,7 @@ def tune_pid(
     """Minimise ``objective`` over the PID gains, starting around ``base_config`` (:func:`tune_controller`)."""
     lo = np.log10([BOUNDS[n][0] for n in GAIN_NAMES])
     hi = np.log10([BOUNDS[n][1] for n in GAIN_NAMES])
-    budget = TuningBudget(pop_size, generations, F, CR, init_spread, seed)
+    budget = TuningBudget(pop_size, generations, F, CR, init_spread, seed, method="de")
     res = tune_controller(PIDBuilder(dict(base_config), context), objective,
                           vector_from_config(base_config), lo, hi, budget, progress=progress, description=description,
                           map_fn=map_fn,

@@ -57,13 +57,15 @@ def differential_evolution(
     seed: int | None = None,
     map_fn: Callable[[Callable, Iterable], Iterable] = map,
     progress: Callable[[int, float], None] | None = None,
+    f0: float | None = None,
 ) -> DEResult:
     """Minimise ``objective`` over the box [lower, upper] starting around ``x0``.
 
     ``init_spread`` is the standard deviation of the initial population around x0 as a
     fraction of (upper - lower). ``progress(generation, best)`` is called after each
     generation (generation 0 = the initial population). Non-finite objective values are
-    treated as +inf.
+    treated as +inf. ``f0``, if given, is the already known objective of ``x0`` (member 0 of the
+    initial population): it is not evaluated again, so ``n_evals = pop_size * (generations + 1) - 1``.
     """
     x0 = _as_vec("x0", x0)
     d = x0.shape[0]
@@ -95,8 +97,12 @@ def differential_evolution(
         vals[~np.isfinite(vals)] = np.inf
         return vals
 
-    fit = evaluate(pop)
-    n_evals = pop_size
+    if f0 is None:
+        fit = evaluate(pop)
+        n_evals = pop_size
+    else:
+        fit = np.concatenate([[float(f0) if np.isfinite(f0) else np.inf], evaluate(pop[1:])])
+        n_evals = pop_size - 1
     history = np.empty(generations + 1)
     best = int(np.argmin(fit))
     history[0] = fit[best]

@@ -16,7 +16,8 @@ import numpy as np
 from hnfn_auv.report.html import Figure, Section, figure_to_png
 from hnfn_auv.report.tables import Table
 
-__all__ = ["comparison_section", "comparison_readings", "validate_comparison", "ratio_figure", "turn_figure"]
+__all__ = ["comparison_section", "comparison_readings", "validate_comparison", "ratio_figure", "turn_figure",
+           "tuning_details", "tuning_figure"]
 
 _LABEL = {"pid": "PID", "hnfn_adaptive": "adaptive HNFN (paper)", "hnfn_fixed": "HNFN, adaptation off",
           "hnfn_2dof": "HNFN 2-DOF", "hnfn_mpc": "HNFN MPC"}
@@ -38,6 +39,48 @@ def validate_comparison(comp: Mapping[str, Any], metrics, controllers) -> None:
                 r = entry.get("ratio_to_pid")
                 if not isinstance(r, Mapping) or any(len(r.get(m, {}).get("ci95", ())) != 2 for m in metrics):
                     raise ValueError(f"comparison.{cond}.{kind}.ratio_to_pid: expected every metric with mean and ci95")
+
+
+_TUNING_KEYS = ("cost", "initial_cost", "evaluations", "method", "search", "pop_size", "generations", "seed", "history",
+                "settings")
+
+
+def tuning_details(spec: Mapping[str, Any]) -> dict[str, Any]:
+    """Per tuned controller of the comparison (``controllers.json``): cost, start cost, counted evaluations,
+    the search and the cost of every evaluation in the order run (``history``; the HNFN's is its stage 2)."""
+    out = {k: {kk: vv for kk, vv in v.items() if kk in _TUNING_KEYS}
+           for k, v in spec.items() if isinstance(v, dict) and k in ("pid", "hnfn_2dof", "hnfn_mpc")}
+    if "hnfn" in spec:
+        st2 = spec["hnfn"]["stage2"]
+        prov = st2.get("provenance", {})
+        out["hnfn_fixed"] = {"cost": st2["cost_stage2"], "initial_cost": st2["cost_stage1"],
+                             "evaluations": st2["evaluations"], "method": prov.get("method"), "search": prov.get("search"),
+                             "pop_size": prov.get("pop_size"), "generations": prov.get("generations"),
+                             "seed": prov.get("seed"), "history": st2.get("history")}
+    return out
+
+
+def tuning_figure(tuning: Mapping[str, Any]) -> bytes | None:
+    """Best tuning-path cost J so far against closed-loop evaluations, one line per tuned controller."""
+    curves = {k: np.asarray([np.inf if v is None else v for v in t["history"]], dtype=float)
+              for k, t in tuning.items() if t.get("history")}
+    if not curves:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 4.0))
+    for k in ("pid", "hnfn_fixed", "hnfn_2dof", "hnfn_mpc"):
+        if k in curves:
+            best = np.minimum.accumulate(curves[k])
+            ax.plot(np.arange(1, best.size + 1), best, color=_COLOR[k], lw=1.5,
+                    label=f"{_LABEL[k]}: {best[0]:.3g} -> {best[-1]:.3g}")
+    ax.set_yscale("log")
+    ax.set_xlabel("closed-loop evaluations on the tuning path (the start is evaluation 1)")
+    ax.set_ylabel("best cost J so far (log scale)")
+    ax.set_title("Tuning: every controller, the same cost and number of evaluations", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return figure_to_png(fig)
 
 
 def _plt():
@@ -183,7 +226,7 @@ def comparison_section(comp: Mapping[str, Any], st_dir: Path, cfg, paper_ratios:
         "Fair comparison: one objective and budget, conditions that hurt fixed gains, "
         f"{ccfg.seeds} seeds (beyond the paper)",
         paragraphs=[
-            f"Every tuned controller was tuned by the same Differential Evolution with the same cost and "
+            f"Every tuned controller was tuned the same way ({budget.get('method') or 'one search'}) with the same cost and "
             f"{budget.get('evaluations')} closed-loop evaluations on the tuning path '{ccfg.tuning_scenario}' with the nominal "
             "plant (PID: nine gains; HNFN: stage 1 from the tuned PID's data on that path, then the stage-2 factors; "
             "model-based controllers: their tunable weights). Test: the seeded zig-zag "
@@ -201,6 +244,11 @@ def comparison_section(comp: Mapping[str, Any], st_dir: Path, cfg, paper_ratios:
     sec.figures.append(Figure(ratio_figure(summary, paper_ratios),
                               "Pitch and yaw RMSE ratio to the PID per condition (95 % CI bars); stars: the paper's "
                               "claimed ratios on its own setup (8.1x pitch, 2.0x yaw)."))
+    png = tuning_figure(tuning_details(spec))
+    if png:
+        sec.figures.append(Figure(png, "Tuning-path cost J (best so far) against closed-loop evaluations, every tuned "
+                                       "controller (the HNFN's: its stage 2 around stage 1). A curve still falling at the end "
+                                       "would mean the budget is too small for that controller."))
     series = {}
     cmp_dir = Path(st_dir) / "comparison"
     for kind in ("pid", "hnfn_adaptive", "hnfn_fixed", "hnfn_2dof", "hnfn_mpc"):

@@ -207,7 +207,7 @@ def build_report(out: Path, st_dir: Path, cfg, ctx: Mapping[str, Any], timing: M
     }
     comp = ctx.get("comparison")
     if comp:
-        from hnfn_auv.report.comparison import validate_comparison
+        from hnfn_auv.report.comparison import tuning_details, validate_comparison
         from hnfn_auv.sim.comparison import COMPARISON_CONTROLLERS, COMPARISON_METRICS, CONDITION_TEXT
 
         validate_comparison(comp["summary"], COMPARISON_METRICS, COMPARISON_CONTROLLERS)
@@ -216,12 +216,7 @@ def build_report(out: Path, st_dir: Path, cfg, ctx: Mapping[str, Any], timing: M
             "goal": comp.get("goal"), "budget": comp["spec"].get("budget"), "missing": comp["spec"].get("missing"),
             "conditions": {c: CONDITION_TEXT.get(c, c) for c in comp["summary"]},
             "settings": cfg.comparison.model_dump(mode="json"),
-            "tuning": {k: {kk: vv for kk, vv in v.items() if kk in ("cost", "initial_cost", "evaluations", "settings")}
-                       for k, v in comp["spec"].items() if isinstance(v, dict) and k in ("pid", "hnfn_2dof", "hnfn_mpc")}
-                      | ({"hnfn_fixed": {"cost": comp["spec"]["hnfn"]["stage2"]["cost_stage2"],
-                                         "initial_cost": comp["spec"]["hnfn"]["stage2"]["cost_stage1"],
-                                         "evaluations": comp["spec"]["hnfn"]["stage2"]["evaluations"]}}
-                         if "hnfn" in comp["spec"] else {}),
+            "tuning": tuning_details(comp["spec"]),
             "runs": [{k: v for k, v in r.items() if k != "series"} for r in comp["runs"]],
         }
     timing = dict(timing)

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -46,6 +46,7 @@ __all__ = [
     "tuning_scenario",
     "comparison_objective",
     "tune_for_comparison",
+    "tuning_record",
     "prepare_controllers",
     "fly_task",
     "sweep_tasks",
@@ -90,6 +91,12 @@ CONDITION_TEXT = {
 }
 
 
+#: Generations of the comparison's tuner (CMA-ES, 6 candidates each: 1 + 6 x 40 = 241 closed-loop runs per
+#: tuned controller) [rule: fixed by the convergence measurement of docs/control.md, "One tuning objective and
+#: budget for every tuned controller", before the comparison's test runs]
+TUNING_GENERATIONS = 40
+
+
 class ComparisonConfig(BaseModel):
     """Settings of the comparison (full run defaults; :meth:`quick` for the pipeline check)."""
 
@@ -98,8 +105,13 @@ class ComparisonConfig(BaseModel):
     seeds: int = Field(10, ge=2)
     duration: float | None = Field(200.0, gt=0, description="s of each comparison run (None: the scenario's)")
     tuning_duration: float | None = Field(150.0, gt=0, description="s of the tuning path (None: the scenario's)")
-    pop_size: int = Field(8, ge=4, description="DE population of every tuned controller")
-    generations: int = Field(7, ge=0)
+    tuning_method: Literal["cma-es", "de"] = Field("cma-es", description="search of every tuned controller "
+                                                   "(control/tuning.TuningBudget)")
+    pop_size: int = Field(6, ge=2, description="candidates per generation of every tuned controller")
+    generations: int = Field(TUNING_GENERATIONS, ge=0, description="generations; CMA-ES: evaluations = 1 + pop_size x "
+                             "generations (the start included), DE: pop_size x (generations + 1)")
+    sigma0: float = Field(0.2, gt=0, le=1, description="CMA-ES: first step, a fraction of each parameter's search range")
+    tuning_seed: int = Field(0, ge=0, description="seed of the search (the same for every tuned controller)")
     conditions: tuple[str, ...] = tuple(CONDITIONS)
     controllers: tuple[str, ...] = COMPARISON_CONTROLLERS
     base_scenario: str = "compare-zigzag"
@@ -115,12 +127,14 @@ class ComparisonConfig(BaseModel):
 
     @property
     def evaluations(self) -> int:
-        return self.pop_size * (self.generations + 1)
+        return self.budget().evaluations
 
-    def budget(self, seed: int = 0):
+    def budget(self):
+        """The :class:`~hnfn_auv.control.tuning.TuningBudget` every tuned controller of the comparison gets."""
         from hnfn_auv.control.tuning import TuningBudget
 
-        return TuningBudget(pop_size=self.pop_size, generations=self.generations, seed=seed)
+        return TuningBudget(pop_size=self.pop_size, generations=self.generations, seed=self.tuning_seed,
+                            method=self.tuning_method, sigma0=self.sigma0)
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -185,10 +199,11 @@ def comparison_objective(cfg: ComparisonConfig) -> Callable[[Any], float]:
 
 def tune_for_comparison(build: Callable[[np.ndarray], Any], x0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                         cfg: ComparisonConfig, progress: Callable[[int, float], None] | None = None, name: str = ""):
-    """Tune any controller the comparison's way: ``build(x)`` -> controller, DE over [lower, upper].
+    """Tune any controller the comparison's way: ``build(x)`` -> controller, searched over [lower, upper] from ``x0``.
 
-    Same cost (J of :mod:`hnfn_auv.sim.cost` with the comparison's angle scales), same budget (``cfg.evaluations``), same
-    tuning path and nominal plant for every controller. Returns a
+    Same cost (J of :mod:`hnfn_auv.sim.cost` with the comparison's angle scales), same search and budget
+    (``cfg.budget()``: CMA-ES, ``cfg.evaluations`` closed-loop runs, the start included), same tuning
+    path and nominal plant for every controller. Returns a
     :class:`~hnfn_auv.control.tuning.TunedController`.
     """
     from hnfn_auv.control.tuning import tune_controller
@@ -198,6 +213,30 @@ def tune_for_comparison(build: Callable[[np.ndarray], Any], x0: np.ndarray, lowe
     res.provenance.update(tuning_scenario=cfg.tuning_scenario, tuning_duration_s=tuning_scenario(cfg).duration,
                           controller=name)
     return res
+
+
+def tuning_record(res) -> dict[str, Any]:
+    """What the comparison keeps of a tuning (controllers.json, results.json): cost, start, counted
+    evaluations, the search, and the cost of every evaluation in the order run (``history``)."""
+    p = res.provenance
+    return {"cost": res.cost, "initial_cost": res.initial_cost, "evaluations": res.n_evals,
+            "method": p.get("method"), "search": p.get("search"), "pop_size": p.get("pop_size"),
+            "generations": p.get("generations"), "seed": p.get("seed"),
+            "history": [float(v) if math.isfinite(v) else None for v in np.asarray(res.values, dtype=float)]}
+
+
+#: The PID's search box in the comparison (log10 of these gains): :data:`hnfn_auv.control.tuning.BOUNDS`
+#: with the pitch and yaw proportional gains up to 1000 N m/rad instead of 100. [measured: on the planned
+#: reference's sub-degree errors every tuning in the narrower box (14 of 14, DE, CMA-ES, Nelder-Mead,
+#: Powell) put the pitch gain at 95-100, its edge, and most the yaw gain too; in the wider box the optima
+#: found lie inside it (pitch 260-290, yaw 50-110); docs/control.md]
+COMPARISON_PID_BOUNDS: dict[str, tuple[float, float]] = {"pitch.kp": (0.5, 1000.0), "yaw.kp": (0.5, 1000.0)}
+
+
+def _pid_bounds() -> dict[str, tuple[float, float]]:
+    from hnfn_auv.control.tuning import BOUNDS
+
+    return {**BOUNDS, **COMPARISON_PID_BOUNDS}
 
 
 # --------------------------------------------------------------------------- controllers
@@ -213,18 +252,19 @@ def _context(sc: Scenario):
 
 def _tune_pid(cfg: ComparisonConfig, pid_base: Mapping[str, Any]) -> dict[str, Any]:
     from hnfn_auv.control.pid import pid_from_config
-    from hnfn_auv.control.tuning import BOUNDS, GAIN_NAMES, config_from_vector, vector_from_config
+    from hnfn_auv.control.tuning import GAIN_NAMES, config_from_vector, vector_from_config
 
     sc = tuning_scenario(cfg)
     ctx, _ = _context(sc)
     base = {k: v for k, v in pid_base.items() if k != "provenance"}
-    lo = np.log10([BOUNDS[n][0] for n in GAIN_NAMES])
-    hi = np.log10([BOUNDS[n][1] for n in GAIN_NAMES])
+    bounds = _pid_bounds()
+    lo = np.log10([bounds[n][0] for n in GAIN_NAMES])
+    hi = np.log10([bounds[n][1] for n in GAIN_NAMES])
     res = tune_for_comparison(lambda v: pid_from_config(config_from_vector(v, base), ctx, "<comparison pid>"),
-                              vector_from_config(base), lo, hi, cfg, name="pid")
+                              vector_from_config(base, bounds), lo, hi, cfg, name="pid")
     conf = config_from_vector(res.x, base)
     conf["provenance"] = res.provenance
-    return {"config": conf, "cost": res.cost, "initial_cost": res.initial_cost, "evaluations": res.n_evals}
+    return {"config": conf, **tuning_record(res), "bounds": {n: list(bounds[n]) for n in GAIN_NAMES}}
 
 
 def _tune_hnfn(cfg: ComparisonConfig, pid_config: Mapping[str, Any]) -> dict[str, Any]:
@@ -282,8 +322,8 @@ def _tune_model_based(cfg: ComparisonConfig, kind: str, identifier_path: str) ->
     base = settings_cls()
     res = tune_for_comparison(lambda v: build(ident, ctx, base.with_vector(v), name=kind), base.tunable_vector(),
                               bounds[:, 0], bounds[:, 1], cfg, name=kind)
-    return {"settings": base.with_vector(res.x).model_dump(mode="json"), "cost": res.cost,
-            "initial_cost": res.initial_cost, "evaluations": res.n_evals, "provenance": res.provenance}
+    return {"settings": base.with_vector(res.x).model_dump(mode="json"), **tuning_record(res),
+            "provenance": res.provenance}
 
 
 def tune_task(task: Mapping[str, Any]) -> dict[str, Any]:
@@ -304,8 +344,11 @@ def prepare_controllers(spec_dir: Path, identifier_path: Path, pid_base: Mapping
     """
     from hnfn_auv.io import write_json
 
+    b = cfg.budget()
     spec: dict[str, Any] = {"identifier": str(identifier_path), "budget": {
-        "pop_size": cfg.pop_size, "generations": cfg.generations, "evaluations": cfg.evaluations}, "missing": {}}
+        "method": b.describe(), "search": b.method, "pop_size": b.pop_size, "generations": b.generations,
+        "sigma0": b.sigma0 if b.method == "cma-es" else None, "seed": b.seed, "evaluations": b.evaluations},
+        "missing": {}}
     tasks = [{"kind": "pid+hnfn", "cfg": cfg.model_dump(mode="json"), "pid_base": dict(pid_base)}]
     for kind in ("hnfn_mpc", "hnfn_2dof"):  # the slowest first
         if kind not in cfg.controllers:

@@ -1,0 +1,123 @@
+"""The comparison's one tuner: it finds a known optimum within its budget, every tuned controller
+gets the same number of closed-loop evaluations (counted), and tuning flies only the tuning path."""
+
+from __future__ import annotations
+
+from importlib import resources
+
+import numpy as np
+import pytest
+
+from hnfn_auv.control.tuning import TuningBudget, tune_controller
+from hnfn_auv.sim import comparison as C
+
+SHIPPED_MODEL = str(resources.files("hnfn_auv.control") / "data" / "hnfn-unsw-extended.json")
+
+# a 9-parameter problem like the PID's (nine log gains in a box of about four decades): a separable
+# quadratic with weights 1..3 and its minimum 1.0 at X_STAR, the start at the centre of the box
+LO, HI = -2.0 * np.ones(9), 2.0 * np.ones(9)
+X_STAR = np.array([1.6, -0.5, 0.3, 1.2, -1.1, 0.0, 0.8, -1.5, 0.5])
+W = np.linspace(1.0, 3.0, 9)
+
+
+def quadratic(x) -> float:
+    return 1.0 + float(np.sum(W * (np.asarray(x, dtype=float) - X_STAR) ** 2))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_comparisons_tuner_reaches_a_known_optimum_within_its_budget(seed):
+    """With the comparison's own budget (CMA-ES, cfg.evaluations = 241 runs) the excess cost over the
+    optimum falls below 5 % of the start's on every seed (measured 0.2-3.7 % on seeds 0-7); the
+    earlier procedure (DE, 8 x 8 = 64 runs) stays above 40 % (measured 29-78 %)."""
+    cfg = C.ComparisonConfig(tuning_seed=seed)
+    res = tune_controller(lambda x: x, quadratic, np.zeros(9), LO, HI, cfg.budget())
+    start = quadratic(np.zeros(9)) - 1.0
+    assert res.n_evals == cfg.evaluations == res.values.size
+    assert res.cost - 1.0 < 0.05 * start
+    assert np.max(np.abs(res.x - X_STAR)) < 0.15 * (HI - LO)[0]
+    assert res.cost == quadratic(res.x) == res.history[-1] == res.values.min()
+    old = tune_controller(lambda x: x, quadratic, np.zeros(9), LO, HI,
+                          TuningBudget(pop_size=8, generations=7, method="de", seed=seed))
+    assert old.n_evals == 64 and old.cost - 1.0 > 0.40 * start
+
+
+def test_cma_es_is_seeded_and_leaves_the_global_random_state_alone():
+    b = C.ComparisonConfig(pop_size=4, generations=3).budget()
+    np.random.seed(5)
+    before = np.random.random()
+    np.random.seed(5)
+    r1 = tune_controller(lambda x: x, quadratic, np.zeros(9), LO, HI, b)
+    assert np.random.random() == before
+    r2 = tune_controller(lambda x: x, quadratic, np.zeros(9), LO, HI, b)
+    np.testing.assert_array_equal(r1.values, r2.values)
+    assert r1.values[0] == quadratic(np.zeros(9)) and np.all(np.diff(r1.history) <= 0)
+
+
+def _tiny(**kw) -> C.ComparisonConfig:
+    return C.ComparisonConfig.quick(tuning_duration=10.0, pop_size=3, generations=2, **kw)
+
+
+def test_every_tuned_kind_spends_the_same_counted_evaluations(monkeypatch):
+    """PID, HNFN stage 2, 2-DOF and MPC: the objective is called exactly cfg.evaluations times for
+    each (counted at the objective, not read from the configuration), and each record says so."""
+    from hnfn_auv.control.base import read_controller_file
+
+    calls: list[str] = []
+    rng = np.random.default_rng(0)
+
+    def counting_objective(cfg):
+        def obj(ctrl):
+            calls.append(type(ctrl).__name__)
+            return float(rng.uniform(1.0, 2.0))
+        return obj
+
+    monkeypatch.setattr(C, "comparison_objective", counting_objective)
+    cfg = _tiny()
+    base, _ = read_controller_file("pid-default")
+    counts, records = {}, {}
+    for kind in ("pid", "hnfn_fixed", "hnfn_2dof", "hnfn_mpc"):
+        calls.clear()
+        if kind == "pid":
+            pid = C._tune_pid(cfg, base)
+            rec = pid
+        elif kind == "hnfn_fixed":
+            rec = C._tune_hnfn(cfg, pid["config"])["stage2"]
+        else:
+            rec = C._tune_model_based(cfg, kind, SHIPPED_MODEL)
+        counts[kind], records[kind] = list(calls), rec
+    assert cfg.evaluations == 7
+    for kind, seen in counts.items():
+        assert len(seen) == 7 == records[kind]["evaluations"] == len(records[kind]["history"]), kind
+    assert {k: set(v) for k, v in counts.items()} == {"pid": {"PIDAutopilot"}, "hnfn_fixed": {"HNFNAutopilot"},
+                                                      "hnfn_2dof": {"HNFN2DOF"}, "hnfn_mpc": {"HNFNMPC"}}
+
+
+def test_tuning_flies_only_the_nominal_tuning_path(monkeypatch):
+    """Every closed-loop run of the tuning (the PID's, stage 1's training run, the HNFN's stage 2, a
+    model-based controller's) flies the tuning scenario: nominal plant, its own path and seed, never
+    a test condition or a test seed."""
+    import hnfn_auv.sim.cost as cost_mod
+    import hnfn_auv.sim.runner as runner_mod
+    from hnfn_auv.control.base import read_controller_file
+
+    flown = []
+    real = runner_mod.run_closed_loop
+
+    def recording(scenario, *a, **kw):
+        flown.append(scenario)
+        return real(scenario, *a, **kw)
+
+    monkeypatch.setattr(cost_mod, "run_closed_loop", recording)
+    monkeypatch.setattr(runner_mod, "run_closed_loop", recording)
+    cfg = C.ComparisonConfig.quick(tuning_duration=10.0, pop_size=2, generations=1)
+    base, _ = read_controller_file("pid-default")
+    C.tune_task({"kind": "pid+hnfn", "cfg": cfg.model_dump(mode="json"), "pid_base": base})
+    C.tune_task({"kind": "hnfn_2dof", "cfg": cfg.model_dump(mode="json"), "identifier": SHIPPED_MODEL})
+    assert len(flown) == 3 * cfg.evaluations + 1  # PID, stage 2, 2-DOF, and stage 1's training run
+    tuning = C.tuning_scenario(cfg).model_dump()
+    assert all(sc.model_dump() == tuning for sc in flown)
+    sc = flown[0]
+    assert sc.name == "compare-tuning" and not sc.faults and sc.damping_variation_pct == 0 == sc.hydro_variation_pct
+    assert sc.current.model_dump() == type(sc.current)().model_dump() and tuple(sc.cg_shift) == (0.0, 0.0, 0.0)
+    tests = [C.condition_scenario(c, s, cfg) for c in C.CONDITIONS for s in range(C.ComparisonConfig().seeds)]
+    assert all(sc.seed != t.seed and sc.path != t.path for t in tests)
