@@ -10,6 +10,12 @@ objective and budget for every tuned controller".
 
     nice -n 10 python benchmarks/tuning_convergence.py --kind pid --seeds 0 1 2
     nice -n 10 python benchmarks/tuning_convergence.py --kind pid --method de --pop-size 8 --generations 7
+    # the budget check: the PID with twice the budget, flown on test seeds (paired with the default's)
+    nice -n 10 python benchmarks/tuning_convergence.py --kind pid --seeds 0 --generations 80 \
+        --fly-seeds 5 --conditions nominal noise_5pct thrust_loss_30pct --out runs/pid_481.json
+
+``--fly-seeds N`` flies each tuned controller on the comparison's first N seeds of ``--conditions``
+(``compare-zigzag``, 200 s) and prints its mean pitch / yaw RMSE; ``--out`` keeps the per-run metrics.
 """
 
 from __future__ import annotations
@@ -19,6 +25,29 @@ import json
 import time
 
 import numpy as np
+
+
+def fly(a, cfg, rec, seed) -> list:
+    """The tuned controller on the first ``a.fly_seeds`` comparison seeds of each condition."""
+    import tempfile
+    from pathlib import Path
+
+    from hnfn_auv.io import write_json
+    from hnfn_auv.sim import comparison as C
+
+    spec = {a.kind: rec, "identifier": a.identifier or "", "missing": {}}
+    runs = []
+    with tempfile.TemporaryDirectory() as d:
+        write_json(Path(d) / "controllers.json", spec)
+        for cond in a.conditions:
+            rs = [C.fly_task({"condition": cond, "seed": s, "controller": a.kind, "spec_dir": d,
+                              "cfg": cfg.model_dump(mode="json")}) for s in range(a.fly_seeds)]
+            runs += rs
+            p, y = (C.mean_ci([r[m] for r in rs]) for m in ("pitch_rmse_deg", "yaw_rmse_deg"))
+            print(f"  {cond}: pitch RMSE {p['mean']:.4g} {p['ci95']}, yaw RMSE {y['mean']:.4g} {y['ci95']} deg "
+                  f"({a.fly_seeds} seeds)", flush=True)
+    C._CACHE.clear()
+    return runs
 
 
 def main(argv=None) -> int:
@@ -33,6 +62,8 @@ def main(argv=None) -> int:
     ap.add_argument("--generations", type=int, default=None, help="default: the comparison's")
     ap.add_argument("--identifier", default=None, help="identifier JSON of the model-based kinds")
     ap.add_argument("--out", default=None, help="write every evaluation's J here (JSON)")
+    ap.add_argument("--fly-seeds", type=int, default=0, help="fly the tuned controller on this many test seeds")
+    ap.add_argument("--conditions", nargs="+", default=["nominal"])
     a = ap.parse_args(argv)
     if a.kind != "pid" and not a.identifier:
         ap.error(f"--identifier is required for {a.kind}")
@@ -52,7 +83,7 @@ def main(argv=None) -> int:
         print(f"{a.kind} {a.method} seed {seed}: {rec['evaluations']} evaluations, {wall:.0f} s; best J "
               + ", ".join(f"{best[n - 1]:.4g} @ {n}" for n in marks), flush=True)
         out[str(seed)] = {"evaluations": rec["evaluations"], "wall_s": wall, "history": rec["history"],
-                          "budget": cfg.budget().describe()}
+                          "budget": cfg.budget().describe(), "runs": fly(a, cfg, rec, seed) if a.fly_seeds else []}
     if a.out:
         with open(a.out, "w") as fh:
             json.dump({"kind": a.kind, "method": a.method, "runs": out}, fh)
