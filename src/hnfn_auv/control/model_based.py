@@ -69,6 +69,7 @@ __all__ = [
     "LOOPS",
     "HNFNPredictor",
     "HNFN2DOF",
+    "ModelBasedSettings",
     "TwoDOFSettings",
     "build_hnfn_2dof",
     "hnfn_2dof_from_config",
@@ -455,17 +456,14 @@ MODEL_STEP_LIMIT = 0.02
 _SCALE_W = np.array([0.1, math.radians(1.0), math.radians(1.0)])  # loop-rate scales (m/s, rad/s)
 
 
-class TwoDOFSettings(BaseModel):
-    """Settings of ``hnfn_2dof`` (also the fields of its controller file)."""
+class ModelBasedSettings(BaseModel):
+    """The settings both model-based controllers share (``hnfn_2dof``: :class:`TwoDOFSettings`,
+    ``hnfn_mpc``: :class:`~hnfn_auv.control.mpc.MPCSettings`): the model, its domain, its on-line
+    learning, the state and current estimates and the backbone adaptation."""
 
     model_config = ConfigDict(extra="forbid")
 
     adapt_model: bool = Field(True, description="adapt the HNFN model on line (the identifier's own guarded BP)")
-    coincidence: tuple[int, int, int] = Field((8, 3, 3), description="surge, pitch, yaw: samples ahead (1..50) at which the predicted rate must meet its target (input held)")
-    kp: tuple[float, float, float] = Field((0.2, 1.5, 1.5), description="surge, pitch, yaw: loop-error feedback (1/s)")
-    ki: tuple[float, float, float] = Field((0.01, 0.02, 0.02), description="surge, pitch, yaw: integral feedback (1/s^2)")
-    regularisation: float = Field(1e-3, gt=0, description="λ of the Newton step (normalised by the input ranges)")
-    newton_fraction: float = Field(0.5, gt=0, le=1, description="fraction of the Newton step taken per sample (1: deadbeat)")
     step_fraction: float = Field(0.02, gt=0, le=0.5, description="finite-difference step of the rollout responses, of each input's range")
     refresh_all: bool = Field(False, description="recompute the response to every input each sample (default: one input per sample, in turn)")
     refresh_period: int = Field(2, ge=1, le=30, description="samples between two refreshes of one input's response (with refresh_all false)")
@@ -484,6 +482,16 @@ class TwoDOFSettings(BaseModel):
                                   "velocities held instead of the model's free response (ControllerEstimation.prediction)")
     backbone: BackboneAdaptationSettings = Field(default_factory=BackboneAdaptationSettings,
                                                  description="RLS adaptation of the model's backbone (control/backbone.py)")
+
+
+class TwoDOFSettings(ModelBasedSettings):
+    """Settings of ``hnfn_2dof`` (also the fields of its controller file)."""
+
+    coincidence: tuple[int, int, int] = Field((8, 3, 3), description="surge, pitch, yaw: samples ahead (1..50) at which the predicted rate must meet its target (input held)")
+    kp: tuple[float, float, float] = Field((0.2, 1.5, 1.5), description="surge, pitch, yaw: loop-error feedback (1/s)")
+    ki: tuple[float, float, float] = Field((0.01, 0.02, 0.02), description="surge, pitch, yaw: integral feedback (1/s^2)")
+    regularisation: float = Field(1e-3, gt=0, description="λ of the Newton step (normalised by the input ranges)")
+    newton_fraction: float = Field(0.5, gt=0, le=1, description="fraction of the Newton step taken per sample (1: deadbeat)")
 
     #: names of the tunable vector (log10 of these values)
     TUNABLE: ClassVar[tuple[str, ...]] = ("kp.surge", "kp.pitch", "kp.yaw", "ki.surge", "ki.pitch", "ki.yaw", "regularisation",

@@ -43,13 +43,11 @@ from typing import Any, ClassVar, Mapping, Sequence
 import numpy as np
 import scipy.sparse as sp
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
-from hnfn_auv.control.estimation import CurrentSettings, EstimatorSettings
-from hnfn_auv.control.backbone import BackboneAdaptationSettings
 from hnfn_auv.control.base import ControllerContext, Measurement, Reference, register_controller_type
 from hnfn_auv.control.model_based import (
-    MODEL_STEP_LIMIT,
+    ModelBasedSettings,
     _build,
     _file_model,
     _from_config,
@@ -64,12 +62,10 @@ _S_Z = np.array([1.0, math.radians(1.0), math.radians(1.0)])
 _S_W = np.array([0.1, math.radians(1.0), math.radians(1.0)])
 
 
-class MPCSettings(BaseModel):
-    """Settings of ``hnfn_mpc`` (also the fields of its controller file)."""
+class MPCSettings(ModelBasedSettings):
+    """Settings of ``hnfn_mpc`` (also the fields of its controller file); the shared ones:
+    :class:`~hnfn_auv.control.model_based.ModelBasedSettings`."""
 
-    model_config = ConfigDict(extra="forbid")
-
-    adapt_model: bool = Field(True, description="adapt the HNFN model on line")
     horizon: int = Field(20, ge=2, le=60, description="prediction and control horizon (samples)")
     blocks: tuple[int, ...] | None = Field(
         (1, 1, 1, 2, 3, 4, 8), description="move blocking: lengths (samples) of the blocks over which each input is held; "
@@ -78,24 +74,8 @@ class MPCSettings(BaseModel):
     qr: tuple[float, float, float] = Field((0.1, 0.1, 0.1), description="surge, pitch, yaw rate weights (per 0.1 m/s, deg/s, deg/s)")
     r_du: float = Field(1.0, gt=0, description="input-move weight (moves normalised by the input ranges)")
     r_u: float = Field(1e-4, ge=0, description="input weight about the middle of the range (normalised)")
-    step_fraction: float = Field(0.02, gt=0, le=0.5, description="finite-difference step of the rollout responses, of each input's range")
-    stay_in_model_domain: bool = Field(True, description="keep commands inside the input range the model was trained on")
     domain_margin: float = Field(0.05, ge=0, le=1, description="the model's input range widened by this fraction of the input's "
                                  "actuator range, away from the range's middle only (with stay_in_model_domain)")
-    restart_gain: float = Field(1.0, gt=0, le=1, description="1: restart from the measurement; < 1: the model's prediction "
-                                "corrected by this fraction of the innovation (against sensor noise)")
-    model_step_limit: float = Field(MODEL_STEP_LIMIT, gt=0, le=2, description="largest fraction of its one-step error one on-line "
-                                    "learning step of the model may remove (OnlineIdentifier.step_limit; the paper's guard: 1)")
-    refresh_period: int = Field(2, ge=1, le=30, description="samples between two refreshes of one input's response (with refresh_all false)")
-    refresh_all: bool = Field(False, description="recompute the response to every input each sample (default: one input per sample, in turn)")
-    estimator: EstimatorSettings = Field(default_factory=EstimatorSettings,
-                                         description="state estimate and adaptation guard (control/estimation.py)")
-    current: CurrentSettings = Field(default_factory=CurrentSettings,
-                                     description="water-current estimate: the model fed water-relative velocities (control/estimation.py)")
-    domain_fallback: bool = Field(True, description="outside the velocities the model was trained on, plan with the measured "
-                                  "velocities held instead of the model's free response (ControllerEstimation.prediction)")
-    backbone: BackboneAdaptationSettings = Field(default_factory=BackboneAdaptationSettings,
-                                                 description="RLS adaptation of the model's backbone (control/backbone.py)")
     eps: float = Field(1e-4, gt=0, description="OSQP eps_abs = eps_rel")
     max_iter: int = Field(200, ge=10, description="OSQP iteration cap (bounds the time of one sample)")
 
