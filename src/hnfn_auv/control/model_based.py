@@ -599,6 +599,17 @@ class _ModelBased:
         self._G_norm = np.zeros(3)
         self.untrusted = 0
 
+    def stats(self) -> dict[str, Any]:
+        """Counts of the trust check, the state and current estimates and the backbone adaptation."""
+        return {"untrusted_responses": self.untrusted, **self.estimation.stats(), **self.predictor.backbone_stats()}
+
+    def _observe(self, measurement: Measurement) -> Measurement:
+        """The state estimate of ``measurement`` (the measurement itself if disabled), which the
+        model observes through the water (the current estimate); returns the estimate."""
+        measurement = self.estimation.measurement(measurement, self.predictor)
+        self.predictor.observe(self.estimation.water_relative(measurement, self.predictor))
+        return measurement
+
     def _loops_now(self, measurement: Measurement, reference: Reference):
         """z0, w0, C from the measurement; with ``restart_gain`` < 1 the pitch and heading and the
         loop rates are the model's prediction corrected by that fraction of the innovation."""
@@ -655,9 +666,6 @@ class HNFN2DOF(_ModelBased):
         self._reset_trust()
         self.last: dict[str, Any] = {}
 
-    def stats(self) -> dict[str, Any]:
-        return {"untrusted_responses": self.untrusted, **self.estimation.stats(), **self.predictor.backbone_stats()}
-
     @property
     def preview_steps(self) -> int:
         """Samples of ``Reference.preview`` this controller uses (the runner passes that many)."""
@@ -683,8 +691,7 @@ class HNFN2DOF(_ModelBased):
 
     def step(self, measurement: Measurement, reference: Reference, dt: float) -> np.ndarray:
         pr = self.predictor
-        measurement = self.estimation.measurement(measurement, pr)  # the state estimate (raw if disabled)
-        pr.observe(self.estimation.water_relative(measurement, pr))  # the model: velocities through the water
+        measurement = self._observe(measurement)
         mc = self._m
         m = int(mc.max())
         z0, w0, C = self._loops_now(measurement, reference)

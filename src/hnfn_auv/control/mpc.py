@@ -230,8 +230,7 @@ class HNFNMPC(_ModelBased):
         return self.H
 
     def stats(self) -> dict[str, Any]:
-        return {"steps": self.n_steps, "qp_fallbacks": self.n_fallback, "untrusted_responses": self.untrusted,
-                **self.estimation.stats(), **self.predictor.backbone_stats()}
+        return {"steps": self.n_steps, "qp_fallbacks": self.n_fallback, **super().stats()}
 
     # tuning interface -------------------------------------------------------------------
     def tunable_parameters(self) -> np.ndarray:
@@ -291,8 +290,7 @@ class HNFNMPC(_ModelBased):
 
     def step(self, measurement: Measurement, reference: Reference, dt: float) -> np.ndarray:
         pr = self.predictor
-        measurement = self.estimation.measurement(measurement, pr)  # the state estimate (raw if disabled)
-        pr.observe(self.estimation.water_relative(measurement, pr))  # the model: velocities through the water
+        measurement = self._observe(measurement)
         lin = self.linearise(measurement, reference)
         P, q = self.qp(lin)
         H = self.H
