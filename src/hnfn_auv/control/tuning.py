@@ -162,7 +162,6 @@ def _cma_es(cost: Callable[[np.ndarray], float], x0: np.ndarray, f0: float, lo: 
             "tolupsigma": 1e300, "maxiter": 10**9}
     es = cma.CMAEvolutionStrategy(z0.tolist(), budget.sigma0, opts)
     best_x, best_f = x0.copy(), f0
-    history = [best_f]
     if progress is not None:
         progress(0, best_f)
     for g in range(1, budget.generations + 1):
@@ -175,7 +174,6 @@ def _cma_es(cost: Callable[[np.ndarray], float], x0: np.ndarray, f0: float, lo: 
             best_x, best_f = xs[i].copy(), float(vals[i])
         # CMA-ES ranks the candidates; a run that produced no number is ranked last
         es.tell(zs, np.where(np.isfinite(vals), vals, 1e30).tolist())
-        history.append(best_f)
         if progress is not None:
             progress(g, best_f)
     return best_x, best_f
