@@ -17,13 +17,16 @@ Protocol (fixed before the run, the same for every data set)
   contiguous folds, free-run score on the held block from a common measured start of 4
   samples; admissible only if within 1 % of the CV-chosen ARX on every output in every fold;
   the best admissible CV score; the chosen structure refitted on the whole estimation record).
-  For our plant ``fit_auv_identifier`` (the single hold-out of ``identifier.select_lags``).
+  For our plant ``fit_auv_identifier``: the same ``select_cv`` over the two estimation records
+  (data sets 1 and 2, each cut into 4 blocks; without the simulation-error training,
+  ``auv.AUV_CV_TRAIN``), free run from the same measured first 4 samples as ARX.
   ``--physics``: the product family, single hold-out. Nothing is set per data set.
 * ARX: least squares on the records of the HNFN's final fit (the whole estimation record), orders
   (1,1)..(4,4) chosen by the same blocked cross-validation as the HNFN (``identify_log``: the pure
   backbone of lag n is ARX(n, n); the lowest order within one standard error of the best); for
-  our plant and ``--physics``: ``ARXModel.select``, fitted on data set 1, orders by the free-run
-  score on data set 2. "ARX (set-2 orders)": the earlier baseline, ``ARXModel.select`` (fitted
+  our plant the orders the paper set's cross-validation chose (``auv.arx_baseline``, fitted on
+  data sets 1 and 2); for ``--physics``: ``ARXModel.select``, fitted on data set 1, orders by the
+  free-run score on data set 2. "ARX (set-2 orders)": the earlier baseline, ``ARXModel.select`` (fitted
   on set 1, orders chosen on set 2), beside it.
 * SysIdentPy 0.9.0 FROLS polynomial NARX (degree 2, lags 2, AIC term selection, least squares), one
   MISO model per output, trained on sets 1 + 2 joined (it takes one record), run in ``.venv-peers``
@@ -122,7 +125,7 @@ def rmse_cols(Y, P, names, scale=None, k0=0):
 
 def bench_auv(say):
     from hnfn_auv.ident.arx import ARXModel
-    from hnfn_auv.ident.auv import aux_of, fit_auv_identifier, simulate_auv_record
+    from hnfn_auv.ident.auv import arx_baseline, aux_of, fit_auv_identifier, simulate_auv_record
     from hnfn_auv.ident.excitation import paper_excitation
     from hnfn_auv.ident.metrics import NU_NAMES
     from hnfn_auv.vehicle import load_vehicle
@@ -132,21 +135,30 @@ def bench_auv(say):
     r1, r2, rv = recs["set1"], recs["set2"], recs["validation"]
     deg = {n: 180 / np.pi for n in ("p", "q", "r")}
     k0 = 4
-    out = {}
+    out, models = {}, {}
     for iset in ("paper", "paper-regressors", "extended"):
         say(f"AUV: HNFN {iset} set")
         t0 = time.perf_counter()
-        m = fit_auv_identifier(iset, r1, r2, physics=PHYSICS)
+        m = models[iset] = fit_auv_identifier(iset, r1, r2, physics=PHYSICS)
         fit_s = time.perf_counter() - t0
-        P = m.predict(rv.tau, rv.nu_meas, aux_of(m, rv), "free_run")
+        P = m.predict(rv.tau, rv.nu_meas, aux_of(m, rv), "free_run", n_initial=k0)
         out[f"HNFN ({iset} set)"] = {"rmse": rmse_cols(rv.nu, P, NU_NAMES, deg, k0), "fit_s": fit_s,
-                                     "structure": {"lags": m.max_lag + 1, "aux": list(m.aux), "residual": dict(m.selected_)}}
+                                     "structure": {"lags": m.max_lag + 1, "aux": list(m.aux), "residual": dict(m.selected_),
+                                                   "chosen": getattr(m, "selection_", {}).get("chosen"),
+                                                   "arx_reference": getattr(m, "arx_reference_", {})}}
+    # the baseline: ARX(n, n) with n chosen by the paper set's own selection (blocked CV, 1-SE), fitted
+    # on the same estimation records; beside it the ARX whose orders data set 2 alone chooses
     say("AUV: ARX")
     t0 = time.perf_counter()
-    arx = ARXModel.select(r1.nu_meas, r1.tau, r2.nu_meas, r2.tau)
+    arx = arx_baseline(models["paper"], r1, r2)
     fit_s = time.perf_counter() - t0
-    P = arx.simulate(rv.nu_meas, rv.tau, "free_run")
+    P = arx.simulate(rv.nu_meas, rv.tau, "free_run", n_initial=k0)
     out["ARX"] = {"rmse": rmse_cols(rv.nu, P, NU_NAMES, deg, k0), "fit_s": fit_s, "orders": [arx.na, arx.nb]}
+    t0 = time.perf_counter()
+    arx2 = ARXModel.select(r1.nu_meas, r1.tau, r2.nu_meas, r2.tau)
+    fit_s = time.perf_counter() - t0
+    P = arx2.simulate(rv.nu_meas, rv.tau, "free_run", n_initial=k0)
+    out["ARX (set-2 orders)"] = {"rmse": rmse_cols(rv.nu, P, NU_NAMES, deg, k0), "fit_s": fit_s, "orders": [arx2.na, arx2.nb]}
     say("AUV: SysIdentPy NARX")
     P, info = run_peer(np.vstack([r1.tau, r2.tau]), np.vstack([r1.nu_meas, r2.nu_meas]), rv.tau, rv.nu_meas)
     out["SysIdentPy"] = {"rmse": rmse_cols(rv.nu, P, NU_NAMES, deg, k0) if P is not None else None, "fit_s": info.get("fit_s"),

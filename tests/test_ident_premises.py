@@ -13,7 +13,7 @@ import pytest
 from hnfn_auv.hnfn import HNFNRegressor
 from hnfn_auv.ident import simerror as S
 from hnfn_auv.ident.arx import ARXModel
-from hnfn_auv.ident.auv import PAPER_INPUT_SET, AUVRecord, auv_identifier, fit_auv_identifier
+from hnfn_auv.ident.auv import PAPER_INPUT_SET, AUVRecord, arx_baseline, auv_identifier, fit_auv_identifier
 from hnfn_auv.ident.identifier import CoupledIdentifier, SubModelSpec
 
 NO_AUX = np.zeros((0, 0))
@@ -174,15 +174,42 @@ def test_paper_set_family_contains_arx(linear_fit, linear_records):
     assert {sm.output: sm.premises for sm in m.submodels} == PAPER_INPUT_SET
     # the backbone reads every measured signal: the ARX regressors
     assert all(set(sm.regressors) >= {"X", "M", "N", "u", "v", "w", "p", "q", "r"} for sm in m.submodels)
-    arx = ARXModel.select(r1.nu_meas, r1.tau, r2.nu_meas, r2.tau)
-    P = m.predict(rv.tau, rv.nu_meas, None, "free_run")
-    Q = arx.simulate(rv.nu_meas, rv.tau, "free_run")
     k0 = 3
+    P = m.predict(rv.tau, rv.nu_meas, None, "free_run", n_initial=k0)
     e = np.sqrt(np.mean((P[k0:] - rv.nu[k0:]) ** 2, axis=0))
+    # within 2 % of its ARX baseline (orders by the same cross-validation, fitted on the same records)
+    Q = arx_baseline(m, r1, r2).simulate(rv.nu_meas, rv.tau, "free_run", n_initial=k0)
     a = np.sqrt(np.mean((Q[k0:] - rv.nu[k0:]) ** 2, axis=0))
     assert np.all(e <= 1.02 * a), (e / a)
     # the paper's regressors alone cannot: they leave out the coupling the system has
     assert auv_identifier("paper-regressors").submodels[3].regressors == ("p",)
+
+
+def test_six_submodels_recover_the_arx_system(linear_fit, linear_records):
+    """On data from an ARX(1, 1) system the six-sub-model identifier's blocked cross-validation
+    keeps no residual HNFN and returns its ARX reference (the pure backbone: ARX(n, n) by least
+    squares on the estimation records), whose coefficients are the system's A (higher lags ~0)."""
+    r1, r2, _ = linear_records
+    m = linear_fit
+    sel = m.selection_
+    assert sel["rule"] == "blocked cross-validation" and sel["folds"] == 4
+    assert set(sel["residual"].values()) == {"none"}
+    n = m.arx_reference_["na"]
+    assert m.max_lag + 1 == n == m.arx_reference_["nb"] and m.arx_reference_["fitted_on"] == "estimation"
+    # folds over the two estimation records only, each cut into 4 equal blocks held out in turn
+    held = sorted(tuple(b) for f in sel["fold_blocks"] for b in f["held"])
+    assert held == [(r, a, a + q) for r, q in ((0, 150), (1, 75)) for a in range(0, 4 * q, q)]
+    # it recovers the system: its one-step prediction on the validation record is the noise-free
+    # A nu(k) + B tau(k) to well within the process noise (std 0.0005)
+    rv = linear_records[2]
+    A = 0.85 * np.eye(6) + 0.03 * np.roll(np.eye(6), 1, axis=1)
+    B = np.array([[0.2, 0, 0], [0, 0, 0.05], [0, 0.05, 0], [0, 0.02, 0.02], [0, 0.2, 0], [0, 0, 0.2]])
+    truth = rv.nu_meas[:-1] @ A.T + rv.tau[:-1] @ B.T
+    P = m.predict(rv.tau, rv.nu_meas, None, "one_step")
+    assert float(np.sqrt(np.mean((P[n:] - truth[n - 1:]) ** 2))) < 0.3 * 0.0005
+    arx = arx_baseline(m, r1, r2)
+    U, Y = r1.tau, r1.nu_meas
+    np.testing.assert_allclose(m.predict(U, Y, None, "one_step")[n:], arx.simulate(Y, U, "one_step")[n:], atol=1e-5)
 
 
 def test_paper_set_fit_sees_no_validation_data(linear_fit, linear_records, monkeypatch):

@@ -11,8 +11,10 @@ from __future__ import annotations
 import inspect
 import json
 import math
+import threading
 import warnings
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable
 
@@ -212,15 +214,28 @@ def map_for_workers(workers: Any) -> tuple[Callable, Any]:
     raise ValueError(f"de.workers: expected None, an int >= 1 or a map-like callable, got {workers!r}")
 
 
+_BLAS_LIMITED = threading.local()  # inside a _one_blas_thread region of this thread
+
+
+@contextmanager
 def _one_blas_thread():
-    """Limit BLAS to one thread if threadpoolctl is available (small solves, shared CPUs, process pools)."""
+    """Limit BLAS to one thread if threadpoolctl is available (small solves, shared CPUs, process
+    pools). Nested regions cost nothing (threadpoolctl's look-up of the libraries takes about a
+    millisecond, more than the small solves inside the identifiers' selection loops)."""
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # pragma: no cover - optional
-        from contextlib import nullcontext
-
-        return nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
+        yield
+        return
+    if getattr(_BLAS_LIMITED, "on", False):
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        _BLAS_LIMITED.on = True
+        try:
+            yield
+        finally:
+            _BLAS_LIMITED.on = False
 
 
 def ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float) -> np.ndarray:

@@ -43,6 +43,8 @@ __all__ = [
     "AUVRecord",
     "auv_identifier",
     "fit_auv_identifier",
+    "arx_baseline",
+    "AUV_CV_TRAIN",
     "simulate_auv_record",
     "default_n_s",
 ]
@@ -88,6 +90,13 @@ TABLE4_RATES: dict[str, tuple[float, float]] = {
     "u": (0.009, 0.1), "v": (0.009, 0.1), "w": (0.009, 0.1), "p": (0.03, 0.05), "q": (0.45, 0.3), "r": (0.1, 0.05),
 }
 
+# The six-sub-model identifier's blocked cross-validation without the simulation-error training of
+# its candidates [choice: time budget, measured 2026-12-16 on our plant (docs/benchmarks.md): with
+# it the three input sets' nominal fits cost 19 / 28 / 74 s CPU instead of 6 / 7 / 22 s, so
+# identify_paper() (six fits) could not stay within 90 s, and it changed no choice: no trained
+# candidate was admissible]. ``fit_auv_identifier(..., train=True)`` turns it on.
+AUV_CV_TRAIN = False
+
 # off-line HNFN settings of every sub-model [choice]: at most five rules as in the paper.
 DEFAULT_HNFN: dict = {
     "max_rules": 5,
@@ -123,7 +132,7 @@ def auv_identifier(input_set: str | Mapping[str, Sequence[str]] = "paper", dt: f
     ``physics``: every sub-model also reads the products of the velocities it feeds back at
     lag 0 (``identifier.physics_terms``: ν_a ν_b and |ν_a| ν_a, Fossen's Coriolis and quadratic
     damping terms), in the backbone and in the residual HNFN.
-    Use :func:`fit_auv_identifier` to choose the lags on data set 2.
+    Use :func:`fit_auv_identifier` to choose the lags (blocked cross-validation over the estimation records).
     """
     input_set = resolve_input_set_name(input_set)
     premises = None
@@ -162,37 +171,80 @@ def auv_identifier(input_set: str | Mapping[str, Sequence[str]] = "paper", dt: f
 
 
 def fit_auv_identifier(input_set, rec1, rec2, dt: float = 0.1, *, hnfn: Mapping | None = None, candidates: bool = True,
-                       backbone: bool = True, lags: Sequence[int] = LAG_RANGE, progress=None, physics: bool = False) -> CoupledIdentifier:
-    """Fit the six-sub-model identifier on ``rec1`` (data set 1) with everything chosen on ``rec2``.
+                       backbone: bool = True, lags: Sequence[int] = LAG_RANGE, progress=None, physics: bool = False,
+                       train: bool | None = None) -> CoupledIdentifier:
+    """Fit the six-sub-model identifier on the estimation records ``rec1`` + ``rec2`` (data sets 1
+    and 2: separate experiments, never joined) with every choice made on them, never on validation.
 
-    Backbone family: lags searched over ``lags`` (the ARX order range) by the set-2 free-run
-    score (:func:`~hnfn_auv.ident.identifier.select_lags`); otherwise the paper's HNFN alone.
+    Backbone family (default): the log identifier's rule, :func:`~hnfn_auv.ident.crossval.select_cv`
+    (docs/identification.md, "The six sub-models"): every estimation record is cut into
+    ``CV_FOLDS`` equal contiguous blocks, fold k holds block k of every record out; lags over
+    ``lags`` (the ARX order range), residual HNFN per sub-model and simulation-error training
+    (models without aux states) chosen by the free-run CV score from a common measured start;
+    the reference is ARX(n, n) with n chosen by the same CV (1-SE rule), a candidate admissible
+    only within 1 % of it on every output in every fold; the chosen structure is refitted on the
+    whole estimation records. The ARX baseline of this model is ``model.arx_reference_`` (its
+    orders) fitted on the same records (:func:`arx_baseline`). ``train`` (default
+    ``AUV_CV_TRAIN``, off): the simulation-error training of the candidates inside the selection.
+    ``"paper-regressors"`` (the paper's structure) cannot contain ARX: its reference is its own
+    pure backbone (the paper's regressors in a linear model), so its choice is within the paper's
+    structure. ``"extended"``: the ARX regressors with φ̃, θ̃ and without them compete; the
+    reference is chosen among the variants without (exactly ARX(n, n)).
+    ``physics=True`` (opt-in product regressors) keeps the single hold-out of data set 2
+    (:func:`~hnfn_auv.ident.identifier.select_lags`), as ``identify_log`` does.
+    Otherwise (``backbone=False``) the paper's HNFN alone, fitted on set 1 and selected on set 2.
     ``rec1``/``rec2``: :class:`AUVRecord` or lists of them (several experiments).
-    ``physics=True`` (backbone family): every sub-model also carries the products of its
-    velocities (``identifier.physics_terms``) as alternative backbones; off by default (on our
-    plant the set-2 rule took none of them, docs/benchmarks.md).
     """
-    r1 = rec1 if isinstance(rec1, (list, tuple)) else [rec1]
-    r2 = rec2 if isinstance(rec2, (list, tuple)) else [rec2]
-    U1, Y1, U2, Y2 = [r.tau for r in r1], [r.nu_meas for r in r1], [r.tau for r in r2], [r.nu_meas for r in r2]
+    from hnfn_auv.ident.crossval import CV_FOLDS, select_cv
 
-    def make(n):
-        return auv_identifier(input_set, dt, hnfn=hnfn, candidates=candidates, backbone=backbone, lags=n, physics=backbone and physics)
+    train = AUV_CV_TRAIN if train is None else bool(train)
+
+    r1 = list(rec1) if isinstance(rec1, (list, tuple)) else [rec1]
+    r2 = list(rec2) if isinstance(rec2, (list, tuple)) else [rec2]
+    U1, Y1, U2, Y2 = [r.tau for r in r1], [r.nu_meas for r in r1], [r.tau for r in r2], [r.nu_meas for r in r2]
+    extended = resolve_input_set_name(input_set) == "extended"
+
+    def make(k):
+        if extended:  # k = (lag, with φ̃, θ̃)
+            return auv_identifier("extended" if k[1] else "extended-noaux", dt, hnfn=hnfn, candidates=candidates, lags=k[0],
+                                  physics=physics)
+        return auv_identifier(input_set, dt, hnfn=hnfn, candidates=candidates, backbone=backbone, lags=k, physics=backbone and physics)
 
     if not backbone:
         m = make(1)
         return m.fit(U1, Y1, [aux_of(m, r) for r in r1], U2, Y2, [aux_of(m, r) for r in r2])
-    A1, A2 = (lambda m: [aux_of(m, r) for r in r1]), (lambda m: [aux_of(m, r) for r in r2])
-    if resolve_input_set_name(input_set) == "extended":
-        # the extended family without φ̃, θ̃ (exactly the ARX regressors) competes on set 2 too:
-        # integrating the attitude in free run can cost more than it brings [choice]
-        keys = [(n, aux) for aux in (True, False) for n in lags]
-        model, _ = select_lags(lambda k: auv_identifier("extended" if k[1] else "extended-noaux", dt, hnfn=hnfn,
-                                                        candidates=candidates, lags=k[0], physics=physics),
-                               U1, Y1, A1, U2, Y2, A2, keys, progress, key_of_order=lambda n: (n, False))
-    else:
-        model, _ = select_lags(make, U1, Y1, A1, U2, Y2, A2, lags, progress)
+    # the extended family without φ̃, θ̃ (exactly the ARX regressors) competes too: integrating the
+    # attitude in free run can cost more than it brings [choice]
+    keys = [(n, a) for a in (True, False) for n in lags] if extended else list(lags)
+    if physics:
+        A1, A2 = (lambda m: [aux_of(m, r) for r in r1]), (lambda m: [aux_of(m, r) for r in r2])
+        model, _ = select_lags(make, U1, Y1, A1, U2, Y2, A2, keys, progress,
+                               key_of_order=(lambda n: (n, False)) if extended else None)
+        return model
+    recs = r1 + r2
+    # each estimation record cut into CV_FOLDS equal blocks: its first CV_FOLDS − 1 as "set 1", the
+    # last as "set 2" of select_cv (the folds are the same either way; no record is joined to another)
+    cut = [int(round(r.t.size * (CV_FOLDS - 1) / CV_FOLDS)) for r in recs]
+    Ua, Ya = [r.tau[:c] for r, c in zip(recs, cut)], [r.nu_meas[:c] for r, c in zip(recs, cut)]
+    Ub, Yb = [r.tau[c:] for r, c in zip(recs, cut)], [r.nu_meas[c:] for r, c in zip(recs, cut)]
+    model, _ = select_cv(make, Ua, Ya, Ub, Yb, keys, progress, aux=lambda m: [aux_of(m, r) for r in recs],
+                         lag_of=(lambda k: int(k[0])) if extended else int,
+                         arx_keys=[k for k in keys if not k[1]] if extended else None, train=train)
     return model
+
+
+def arx_baseline(model: CoupledIdentifier, rec1, rec2):
+    """The ARX baseline of a model of :func:`fit_auv_identifier`: ARX(n, n) of the orders its
+    selection chose (``model.arx_reference_``), fitted by least squares on the same estimation
+    records (each on its own) as the model's final fit; with the single hold-out (``physics``,
+    ``fitted_on`` absent) on data set 1."""
+    from hnfn_auv.ident.arx import ARXModel
+
+    r1 = list(rec1) if isinstance(rec1, (list, tuple)) else [rec1]
+    r2 = list(rec2) if isinstance(rec2, (list, tuple)) else [rec2]
+    ref = model.arx_reference_
+    recs = r1 + r2 if ref.get("fitted_on") == "estimation" else r1
+    return ARXModel(int(ref["na"]), int(ref["nb"])).fit([r.nu_meas for r in recs], [r.tau for r in recs])
 
 
 def resolve_input_set_name(input_set):

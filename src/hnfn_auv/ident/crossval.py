@@ -127,20 +127,28 @@ class _Lag:
 
 
 def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, progress=None, folds: int = CV_FOLDS,
-              refit: bool | None = None):
+              refit: bool | None = None, *, aux: Callable | None = None, lag_of: Callable | None = None,
+              arx_keys: Sequence | None = None, train: bool = True):
     """Choose the structure of the backbone family by blocked cross-validation (module docstring).
 
     ``factory(n)`` makes an unfitted backbone-family identifier of lag n; ``U1, Y1, U2, Y2`` are
     lists of records, ``U1[r]``/``U2[r]`` the contiguous set-1 / set-2 parts of record r.
     Returns ``(model, tried)``: the chosen structure fitted on the estimation records (``refit``,
-    default ``CV_REFIT``; else on set 1, the last fold) and the CV record of every candidate."""
+    default ``CV_REFIT``; else on set 1, the last fold) and the CV record of every candidate.
+
+    ``aux`` (models with auxiliary states, e.g. the six-sub-model identifier's φ̃, θ̃):
+    ``aux(model)`` gives the aux measurements of every estimation record (sets 1 + 2, contiguous).
+    ``lags`` may be structure keys other than the lag (``lag_of(key)`` is the lag, default
+    ``int``); ``arx_keys``: the keys whose pure backbone is ARX(n, n), among which the reference
+    is chosen (default: every key). ``train=False``: no simulation-error training in the
+    selection (the candidates as fitted; a caller whose time budget does not allow it)."""
     from hnfn_auv.hnfn.model import _one_blas_thread
 
     with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
-        return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit)
+        return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux, lag_of or int, arx_keys, train)
 
 
-def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
+def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, lag_of=int, arx_keys=None, train=True):
     from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
@@ -155,8 +163,13 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     sd = np.nanstd(np.vstack(Ye), axis=0)
     sd[~(sd > 0)] = 1.0
 
+    def aux_of(m):
+        return None if aux is None else [np.asarray(a, dtype=float) for a in aux(m)]
+
     def pieces(m, spec):
-        return m._records([Ue[r][a:b] for r, a, b in spec], [Ye[r][a:b] for r, a, b in spec], None)
+        A = aux_of(m)
+        return m._records([Ue[r][a:b] for r, a, b in spec], [Ye[r][a:b] for r, a, b in spec],
+                          None if A is None else [A[r][a:b] for r, a, b in spec])
 
     # 1. per lag and fold: backbone and residual options on the fold's training records
     fitted: dict = {}
@@ -167,7 +180,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
             for f in fl:
                 m = factory(key)
                 tr = pieces(m, f["train"])
-                m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], None)
+                m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], [a for _, _, a in tr])
                 models.append(m)
                 options.append(m.residual_options(tr))
         except ValueError:  # too few samples for this many regressors
@@ -178,7 +191,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     if not fitted:
         raise ValueError("blocked cross-validation: no lag could be fitted in every fold")
     # the common start of every held block: the first `start` samples measured, scored after them
-    start = max(int(k) for k in fitted)
+    start = max(lag_of(k) for k in fitted)
     held = {key: [pieces(lg.models[i], f["held"]) for i, f in enumerate(fl)] for key, lg in fitted.items()}
 
     def apply(m, opts, combo):
@@ -221,10 +234,10 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     n_sub = len(next(iter(fitted.values())).models[0].submodels)
     zero = (0,) * n_sub
     arx_rows = {k: summary(add(k, zero)) for k in fitted}
-    arx_ok = [k for k in fitted if np.all(np.isfinite(pool[(k, zero, False)]))]
+    arx_ok = [k for k in fitted if (arx_keys is None or k in arx_keys) and np.all(np.isfinite(pool[(k, zero, False)]))]
     if not arx_ok:
         raise ValueError("blocked cross-validation: no ARX order gave a finite free run on every held block")
-    ref_key = min(_within_one_se({k: arx_rows[k][1] for k in arx_ok}), key=lambda k: (int(k), arx_rows[k][0]))
+    ref_key = min(_within_one_se({k: arx_rows[k][1] for k in arx_ok}), key=lambda k: (lag_of(k), arx_rows[k][0]))
     ref = arx_rows[ref_key][2]
     ref_E = pool[(ref_key, zero, False)]
 
@@ -250,8 +263,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     # 4. simulation-error training: (a) the best candidates as fitted and the best pure backbone
     #    after the short training; (b) every candidate of the search after the whole schedule,
     #    the best pure backbone first, then feed by feed, within the compute budget
-    if all(supports(lg.models[0]) for lg in fitted.values()):
-        ranked = sorted((k for k in pool if np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
+    trainable = {k for k, lg in fitted.items() if train and supports(lg.models[0])}  # (models with aux states: not trained)
+    if trainable:
+        ranked = sorted((k for k in pool if k[0] in trainable and np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
         top = ranked[:CV_TRAIN_TOP]
         pure = [k for k in ranked if k[1] == zero]
         if pure and pure[0] not in top:
@@ -310,8 +324,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     if refit:  # the chosen structure refitted on the whole estimation record of every experiment
         say(f"lag {key}: the chosen structure refitted on the whole estimation record")
         m = factory(key)
-        recs = m._records(Ue, Ye, None)
-        m.fit(Ue, Ye, None)
+        recs = m._records(Ue, Ye, aux_of(m))
+        m.fit(Ue, Ye, aux_of(m))
         opts = m.residual_options(recs)
         if all(i < len(o) for i, o in zip(combo, opts)):
             apply(m, opts, combo)
@@ -338,7 +352,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     else:
         model.sim_training_ = {"kept": [], "candidates_trained": n_trained}
     model.lags_tried_ = tried
-    model.arx_reference_ = {"na": int(ref_key), "nb": int(ref_key), "lag": ref_key, "rule": "blocked cross-validation, 1-SE",
+    model.arx_reference_ = {"na": lag_of(ref_key), "nb": lag_of(ref_key), "lag": ref_key, "rule": "blocked cross-validation, 1-SE",
                             "cv_nrmse": ref.tolist(), "cv_score_by_lag": {str(k): arx_rows[k][0] for k in fitted},
                             "fitted_on": "estimation" if refit else "set1"}
     model.defer_gradient_ = False
