@@ -135,6 +135,9 @@ def test_identify_paper_quick_layout(tmp_path):
         assert not any(v["stuck"] for v in diag[iset]["stuck_or_clipped"].values()), iset
     tables = (out / "tables.md").read_text()
     assert "**the paper**" in tables and "0.0204" in tables  # the paper's Table 3 q beside ours
+    # Tables 3-5 keep the paper's structure beside ours: every table has rows of both input sets
+    for block in tables.split("### ")[1:6]:
+        assert "| paper-regressors set" in block and "| paper set" in block and "| extended set" in block, block[:80]
     assert (out / "fig09_offline_free_run.png").stat().st_size > 10_000
     r = runner.invoke(app, ["identify-paper", "--out", str(out), "--quick"])
     assert r.exit_code == 2 and "--force" in r.output
