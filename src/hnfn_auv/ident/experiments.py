@@ -3,8 +3,9 @@
 ``identify_paper()`` runs everything and returns an :class:`IdentPaperResult`:
 
 - ``offline``: each input set as the backbone family (linear backbone + HNFN residual, lags 1..4;
-  ``auv.fit_auv_identifier``), fitted on data set 1 with every choice made on data set 2, the
-  frozen model validated on a fresh realisation (Table 3, Fig. 9). The input sets: ``paper`` (the
+  ``auv.fit_auv_identifier``) with every choice made by the log identifier's blocked
+  cross-validation over data sets 1 and 2 and the chosen structure refitted on both, the frozen
+  model validated on a fresh realisation (Table 3, Fig. 9). The input sets: ``paper`` (the
   paper's §3.3 regressors as the residual HNFN's premises on a backbone over every measured
   signal: ours, it contains ARX), ``paper-regressors`` (the paper's regressors alone: the paper's
   structure, beside ours as in the paper's Tables 3–5) and ``extended`` (ours);
@@ -99,8 +100,8 @@ def _records(vehicle, spec: ExcitationSpec, seed: int, noise_pct: float = 0.0, h
 
 
 def _fit(iset: str, recs: Mapping[str, AUVRecord], dt: float, hnfn: Mapping, candidates: bool) -> CoupledIdentifier:
-    """The six-sub-model identifier of input set ``iset``: backbone family, lags and residuals chosen on
-    data set 2 (``auv.fit_auv_identifier``)."""
+    """The six-sub-model identifier of input set ``iset``: backbone family, lags and residuals chosen by
+    blocked cross-validation over data sets 1 and 2 (``auv.fit_auv_identifier``); never the validation record."""
     return fit_auv_identifier(iset, recs["set1"], recs["set2"], dt, hnfn=hnfn, candidates=candidates)
 
 
