@@ -150,7 +150,7 @@ def identify_paper(quick: bool = False, seed: int = 0, input_sets: Sequence[str]
     midrun: dict = {}
     for iset in input_sets:
         t0 = time.perf_counter()
-        say(f"training the {iset} input set (structure + BP on set 1, DE on set 2)")
+        say(f"training the {iset} input set (blocked cross-validation over data sets 1 and 2)")
         model = _fit(iset, nominal, dt, hn, not quick)
         say(f"training the {iset} input set on noisy data")
         model_noise = _fit(iset, noisy, dt, hn, not quick)
