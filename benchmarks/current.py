@@ -111,6 +111,12 @@ def main(argv=None) -> int:
                   f"error {err:.3f} m/s (std {st['current_std']:.3f}, threshold {st['current_threshold']:.3f}); "
                   f"outside domain {st.get('outside_state_domain_samples')}, at command limit {st.get('at_command_limit_samples')}, "
                   f"untrusted {st.get('untrusted_responses')}; cross-track {r['cross_track_rmse_m']:.2f} m")
+    for r in runs:
+        st = r.get("stats") or {}
+        if "hand_overs" in st:
+            print(f"  {r['condition']:15s} {r['controller']:10s} seed {r['seed']}: hand-overs {st['hand_overs']}, hand-backs "
+                  f"{st['hand_backs']}, on the fallback {st['supervisor_fallback_samples']} samples, switches "
+                  f"{[(round(t, 1), k) for t, k in st['switches']]}")
     if a.out:
         Path(a.out).write_text(json.dumps({"runs": runs, "summary": summary, "wall_s": wall, "load_start": load0,
                                            "overrides": a.set, "metrics": list(COMPARISON_METRICS)}, default=float))

@@ -8,6 +8,7 @@ import pytest
 
 from hnfn_auv.control.base import ControllerContext, ControllerFileError, Measurement, Reference, controller_from_config, load_controller
 from hnfn_auv.control.model_based import HNFN2DOF, build_hnfn_2dof
+from hnfn_auv.control.supervisor import Supervised
 from hnfn_auv.control.mpc import HNFNMPC, build_hnfn_mpc
 from mbc_models import Hold, fly_recording, step_scenario, unsw_model
 
@@ -37,8 +38,10 @@ def test_controller_files_build_both_types(model_file, tmp_path):
     for t, cls in (("hnfn_2dof", HNFN2DOF), ("hnfn_mpc", HNFNMPC)):
         f = tmp_path / f"{t}.toml"
         f.write_text(f'type = "{t}"\nidentifier = "{model_file}"\n')
-        ctl = load_controller(f, CTX)
-        assert isinstance(ctl, cls) and ctl.output_names == ("X", "M", "N")
+        ctl = load_controller(f, CTX)  # supervised by default, the shipped PID its fallback
+        assert isinstance(ctl, Supervised) and isinstance(ctl.primary, cls) and ctl.output_names == ("X", "M", "N")
+        f.write_text(f'type = "{t}"\nidentifier = "{model_file}"\n[supervisor]\nenabled = false\n')
+        assert isinstance(load_controller(f, CTX), cls)
     with pytest.raises(ControllerFileError, match=r"x\.toml: field 'identifier': no such model file"):
         controller_from_config({"type": "hnfn_mpc", "identifier": "missing.json"}, CTX, str(tmp_path / "x.toml"))
     with pytest.raises(ControllerFileError, match=r"field 'horizon'"):

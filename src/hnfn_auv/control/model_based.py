@@ -62,6 +62,7 @@ from hnfn_auv.control.base import (
 )
 from hnfn_auv.control.estimation import ControllerEstimation, CurrentSettings, EstimatorSettings
 from hnfn_auv.control.backbone import BackboneAdaptationSettings
+from hnfn_auv.control.supervisor import SupervisorSettings
 from hnfn_auv.control.kernels import preview_horizon
 from hnfn_auv.vehicle.sensors import NU_NAMES
 
@@ -482,6 +483,9 @@ class ModelBasedSettings(BaseModel):
                                   "velocities held instead of the model's free response (ControllerEstimation.prediction)")
     backbone: BackboneAdaptationSettings = Field(default_factory=BackboneAdaptationSettings,
                                                  description="RLS adaptation of the model's backbone (control/backbone.py)")
+    supervisor: SupervisorSettings = Field(default_factory=SupervisorSettings,
+                                           description="hand over to a feedback fallback outside the model's trusted domain "
+                                           "(control/supervisor.py)")
 
 
 class TwoDOFSettings(ModelBasedSettings):
@@ -556,6 +560,11 @@ class _ModelBased:
         self.u_start = np.clip(mid, self.cmin, self.cmax)
         self.estimation = ControllerEstimation(self.settings.estimator, self.dt, self.urange, self.settings.current,
                                                self.predictor.state_domain(), self.settings.domain_fallback)
+        #: a supervisor's hook (control/supervisor.py): outputs-order command -> the command applied instead,
+        #: which the controller then learns with and starts its next step from; None: its own command
+        self.command_filter = None
+        #: the controller's own command of the last step (identifier order), before ``command_filter``
+        self.proposed = self.u_start.copy()
 
     def __setstate__(self, d):  # unpickled: as after reset() (the model as loaded)
         self.__dict__.update(d)
@@ -635,6 +644,19 @@ class _ModelBased:
         out[self.predictor.perm] = tau
         return out
 
+    def proposed_outputs(self) -> np.ndarray:
+        """The controller's own command of the last step (outputs order), before ``command_filter``."""
+        return self._to_outputs(self.proposed)
+
+    def _apply_filter(self, tau: np.ndarray) -> np.ndarray:
+        """``tau`` (identifier order) kept as :attr:`proposed`; the command applied instead when a
+        supervisor's ``command_filter`` is set (identifier order), else ``tau``."""
+        self.proposed = tau.copy()
+        f = self.command_filter
+        if f is None:
+            return tau
+        return np.asarray(f(self._to_outputs(tau)), dtype=float)[self.predictor.perm]
+
 
 class HNFN2DOF(_ModelBased):
     """Inverse-model feed-forward (Newton step on the HNFN prediction) plus feedback; see the module doc."""
@@ -706,8 +728,11 @@ class HNFN2DOF(_ModelBased):
         vec[0], vec[1], vec[3] = z0, w0, tau0
         vec[2] = (-z0[0], wrap_pi(float(reference.theta_d) - z0[1]), wrap_pi(float(reference.psi_d) - z0[2]))
         out, J = np.empty((6, 3)), np.empty((3, 3))
+        held = self._integral.copy() if self.command_filter is not None else None  # not flying: its integral held
         _two_dof_core(nu_hat, G, C, zr, wr, self._rows, self.dt, self._par, vec, self._integral, out, J)
-        tau, d_ff, d_fb = out[0], out[1], out[2]
+        tau = self._apply_filter(out[0])
+        if held is not None:
+            self._integral[:] = held
         self._tau = tau
         self.estimation.learn(pr, tau, self.cmin, self.cmax)
         self.last = {"out": out, "J": J}  # identifier input order; see feedforward()/feedback()
@@ -752,7 +777,9 @@ def _from_config(ctl_cls, settings_cls, file_cls, cfg: Mapping[str, Any], contex
         raise ControllerFileError(f"{source}: field 'identifier': no such model file {path} (make one with `hnfn-auv identify-paper --out DIR` "
                                   "-> DIR/model_extended.json, or `hnfn-auv reproduce` -> DIR/stages/identifier_extended.json)")
     settings = settings_cls.model_validate(c.model_dump(exclude={"type", "identifier", "name", "description"}))
-    return ctl_cls(str(path), context, settings, c.name, where=f"{source}: field 'identifier'")
+    from hnfn_auv.control.supervisor import supervise
+
+    return supervise(ctl_cls(str(path), context, settings, c.name, where=f"{source}: field 'identifier'"), context, source=source)
 
 
 TwoDOFFile = _file_model(TwoDOFSettings, "hnfn_2dof")

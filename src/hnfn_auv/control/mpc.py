@@ -301,6 +301,7 @@ class HNFNMPC(_ModelBased):
             x = x0
         x = np.minimum(np.maximum(x, self._lo), self._hi)
         plan = (self._E @ x).reshape(3, H).T.copy()
+        plan[0] = self._apply_filter(plan[0])  # a supervisor's hook (control/supervisor.py)
         self._plan = plan
         self._last = plan[0].copy()
         self.n_steps += 1

@@ -421,7 +421,10 @@ def build_compared(kind: str, spec: Mapping[str, Any], sc: Scenario, adaptation:
     if mb is None or kind not in spec:
         raise RuntimeError(f"{kind}: not prepared ({spec.get('missing', {}).get(kind, 'unknown controller')})")
     settings_cls, _, build = mb
-    return build(_identifier(spec["identifier"]), ctx, settings_cls.model_validate(spec[kind]["settings"]), name=kind)
+    ctl = build(_identifier(spec["identifier"]), ctx, settings_cls.model_validate(spec[kind]["settings"]), name=kind)
+    from hnfn_auv.control.supervisor import supervise  # the fallback: the compared PID (docs/control.md)
+
+    return supervise(ctl, ctx, build_compared("pid", spec, sc) if ctl.settings.supervisor.enabled else None)
 
 
 SERIES = ("t", "pitch_error", "yaw_error", "psi_ref", "theta_ref", "turning")
