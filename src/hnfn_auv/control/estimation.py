@@ -805,7 +805,7 @@ class ControllerEstimation:
         # outside by more than 3 std of the measurement noise (the on-line estimate): a noisy
         # reading near the edge is not a state outside the range
         margin = 3.0 * self.estimator.noise_std[:6] if self.estimator is not None else 0.0
-        self.outside = bool(np.any((nu < self.state_lo - margin) | (nu > self.state_hi + margin)))
+        self.outside = bool(((nu < self.state_lo - margin) | (nu > self.state_hi + margin)).any())
         self.outside_domain += int(self.outside)
         return m
 
@@ -836,12 +836,11 @@ class ControllerEstimation:
         if self.current is not None:
             self.current.set_command(tau_m)
         span = 1e-6 * (cmax - cmin)
-        self.at_domain_limit += int(bool(np.any((tau <= cmin + span) | (tau >= cmax - span))))
+        saturated = bool(((tau <= cmin + span) | (tau >= cmax - span)).any())
+        self.at_domain_limit += int(saturated)
         if self.guard is None:
             predictor.learn(tau_m)
             return
-        span = 1e-6 * (cmax - cmin)
-        saturated = bool(np.any((tau <= cmin + span) | (tau >= cmax - span)))
         allow = self.guard.allow(self.estimator, saturated)
         predictor.learn(tau_m, adapt=allow)
         if allow:
