@@ -9,12 +9,13 @@ fly home on feedback than be lost, so :class:`Supervised` wraps a model-based co
 *primary*) and a fallback controller on the same actuators (a PID) and decides every sample
 which of the two flies the vehicle:
 
-- **the indicator**: at sample k the primary's own command (before the supervisor) has an input
-  at the limit of the model's input domain (``cmin``/``cmax``: the range the model was trained
-  on, within the actuator limits), or its trust check rejected a response of the model (the
-  model's sensitivity to an input reversed or vanished, ``untrusted``), or the velocities the
-  model observes lie outside the range it was trained on (``ControllerEstimation.outside``).
-  Each means the model is asked about a region it has no data of.
+- **the indicator**: at sample k the primary's trust check rejected a response of the model
+  (the model's sensitivity to an input reversed or vanished, ``untrusted``: the model is flat or
+  wrong where the vehicle is), or the velocities the model observes lie outside the range it
+  was trained on by more than their noise (``ControllerEstimation.outside``). A command at the
+  limit of the model's input domain is *not* an indicator: a weaker plant (thrust loss, pumps
+  ×0.4, +50 % hydrodynamics) needs the largest commands the model knows, and there the
+  model-based controllers still beat the PID (docs/control.md).
 - **hand over** when the indicator was on for more than ``hand_over_fraction`` of the last
   ``window_s`` seconds; **hand back** when it has been off for ``hand_back_s`` seconds in a row,
   doubled after each hand-over of the run (a back-off against switching to and fro).
@@ -106,12 +107,9 @@ class Supervised:
     # ------------------------------------------------------------------------------------
     def _indicator(self) -> bool:
         p = self.primary
-        tau = p.proposed
-        span = 1e-6 * (p.cmax - p.cmin)
-        at_limit = bool(np.any((tau <= p.cmin + span) | (tau >= p.cmax - span)))
         rejected = p.untrusted > self._untrusted
         self._untrusted = p.untrusted
-        return at_limit or rejected or bool(p.estimation.outside)
+        return rejected or bool(p.estimation.outside)
 
     def _switch(self, t: float, u_new: np.ndarray, kind: str) -> None:
         """Start the bumpless ramp from the last applied command to the incoming controller's."""
