@@ -185,6 +185,7 @@ def main() -> None:
     from hnfn_auv.control.base import ReferencePreview
     from hnfn_auv.control.model_based import build_hnfn_2dof
     from hnfn_auv.control.mpc import build_hnfn_mpc
+    from hnfn_auv.control.supervisor import Supervised
     from hnfn_auv.sim import load_scenario, run_closed_loop
     from hnfn_auv.vehicle import load_vehicle
 
@@ -227,6 +228,9 @@ def main() -> None:
         # with the backbone adaptation (control/backbone.py, an option)
         "mpc_bb": build_hnfn_mpc(ident, ctx, {**mpc_settings, "backbone": {"enabled": True}}),
         "2dof_bb": build_hnfn_2dof(ident, ctx, {"backbone": {"enabled": True}}),
+        # supervised as in the shipped files and the comparison (control/supervisor.py; the PID its fallback, stepped too)
+        "2dof_sup": Supervised(build_hnfn_2dof(ident, ctx), load_controller("pid", ctx)),
+        "mpc_sup": Supervised(build_hnfn_mpc(ident, ctx, mpc_settings), load_controller("pid", ctx)),
         "pid": pid,
     }
     print(f"# controller step time, {dt_.date.today().isoformat()}, {platform.processor() or platform.machine()}, "
