@@ -38,6 +38,10 @@ Controller files (``type = "hnfn_2dof"``)::
     kp = [0.2, 1.5, 1.5]                 # (1/s)
     ki = [0.01, 0.02, 0.02]              # (1/s^2)
     newton_fraction = 0.5                # of the Newton step per sample (1: deadbeat)
+
+    [supervisor]                         # control/supervisor.py: outside the model's trusted domain,
+    enabled = true                       # hand over (bumpless) to a feedback fallback on the same inputs
+    fallback = "pid"                     # a shipped name or a controller file
 """
 
 from __future__ import annotations

@@ -72,6 +72,8 @@ class Supervised:
         self.dt = float(primary.dt)
         self._n_window = max(1, int(round(self.supervisor.window_s / self.dt)))
         self._n_ramp = int(round(self.supervisor.ramp_s / self.dt))
+        self._n_over = self.supervisor.hand_over_fraction * self._n_window  # indicator samples in the window to hand over
+        self._n_back = self.supervisor.hand_back_s / self.dt  # clean samples to hand back (× 2^(hand-overs − 1))
         self.reset()
 
     @property
@@ -88,7 +90,7 @@ class Supervised:
         self.primary.reset()
         self.fallback.reset()
         self.primary.command_filter = None
-        self._ring = np.zeros(self._n_window, dtype=np.bool_)
+        self._ring = [False] * self._n_window
         self._k = 0
         self._on = 0  # indicator samples in the window
         self._clean = 0  # consecutive samples with the indicator off
@@ -132,36 +134,34 @@ class Supervised:
         return self._ramped(u_primary)
 
     def step(self, measurement: Measurement, reference: Reference, dt: float) -> np.ndarray:
-        u_fb = np.asarray(self.fallback.step(measurement, reference, dt), dtype=float)
-        self._u_fb = u_fb
+        self._u_fb = u_fb = self.fallback.step(measurement, reference, dt)
         p = self.primary
         # the primary learns with (and starts its next step from) the command applied; its hook is
         # only set while the applied command differs from its own
         p.command_filter = self._filter if (self.on_fallback or self._ramp_left > 0) else None
-        u = np.asarray(p.step(measurement, reference, dt), dtype=float)
+        u = p.step(measurement, reference, dt)
         if self.on_fallback:
             self.fallback_samples += 1
         # the indicator of this sample, in the window (ring buffer)
         ind = self._indicator()
         i = self._k % self._n_window
-        self._on += int(ind) - int(self._ring[i])
+        self._on += ind - self._ring[i]
         self._ring[i] = ind
         self._k += 1
         self._clean = 0 if ind else self._clean + 1
-        t = float(measurement.t)
-        s = self.supervisor
-        if not self.on_fallback and self._on > s.hand_over_fraction * self._n_window:
-            self.on_fallback = True
-            self.hand_overs += 1
-            self._clean = 0
-            self._switch(t, u_fb, "over")
-        elif self.on_fallback and self._clean * self.dt >= s.hand_back_s * 2 ** (self.hand_overs - 1):
+        if not self.on_fallback:
+            if self._on > self._n_over:
+                self.on_fallback = True
+                self.hand_overs += 1
+                self._clean = 0
+                self._switch(measurement.t, u_fb, "over")
+        elif self._clean >= self._n_back * 2 ** (self.hand_overs - 1) - 1e-9:
             self.on_fallback = False
             self.hand_backs += 1
-            self._switch(t, p.proposed_outputs(), "back")
-            self._ring[:] = False
+            self._switch(measurement.t, p.proposed_outputs(), "back")
+            self._ring = [False] * self._n_window
             self._on = 0
-        self._u_last = u.copy()
+        self._u_last = u
         return u
 
     def stats(self) -> dict[str, Any]:
