@@ -228,7 +228,9 @@ def main() -> None:
         # with the backbone adaptation (control/backbone.py, an option)
         "mpc_bb": build_hnfn_mpc(ident, ctx, {**mpc_settings, "backbone": {"enabled": True}}),
         "2dof_bb": build_hnfn_2dof(ident, ctx, {"backbone": {"enabled": True}}),
-        # supervised as in the shipped files and the comparison (control/supervisor.py; the PID its fallback, stepped too)
+        # supervised as in the shipped files and the comparison (control/supervisor.py; the PID its fallback, stepped too).
+        # In this replay the measurements do not respond to the controller's commands: its trust check rejects and the
+        # supervisor hands over, so these rows time the shadow path, not a supervised flight (docs/benchmarks.md)
         "2dof_sup": Supervised(build_hnfn_2dof(ident, ctx), load_controller("pid", ctx)),
         "mpc_sup": Supervised(build_hnfn_mpc(ident, ctx, mpc_settings), load_controller("pid", ctx)),
         "pid": pid,
