@@ -14,8 +14,10 @@ from hnfn_auv.control.supervisor import Supervised, SupervisorSettings
 from hnfn_auv.sim.comparison import ComparisonConfig, condition_scenario
 from hnfn_auv.sim.runner import run_closed_loop
 from hnfn_auv.vehicle import load_vehicle
+from mbc_models import Hold
 
 DT = 0.1
+NAMES = ("X", "M", "N")
 
 
 class _Scripted:
@@ -51,18 +53,6 @@ class _Scripted:
         return u
 
 
-class _Constant:
-    def __init__(self, u):
-        self.output_names = ("X", "M", "N")
-        self.u = np.asarray(u, dtype=float)
-
-    def reset(self):
-        pass
-
-    def step(self, m, r, dt):
-        return self.u.copy()
-
-
 def _drive(sup, T):
     ref = Reference(0.0, 0.0, 0.0, 0.0)
     U, mode = [], []
@@ -74,7 +64,7 @@ def _drive(sup, T):
 
 def test_hands_over_outside_the_domain_and_back_inside_it_bumpless():
     prim = _Scripted([5.0, 1.0, -1.0], out=(20.0, 60.0))
-    fb = _Constant([0.0, -2.0, 2.0])
+    fb = Hold(NAMES, [0.0, -2.0, 2.0])
     s = SupervisorSettings(window_s=10.0, hand_over_fraction=0.5, hand_back_s=20.0, ramp_s=2.0)
     sup = Supervised(prim, fb, s)
     U, mode = _drive(sup, 120.0)
@@ -101,7 +91,7 @@ def test_hands_over_outside_the_domain_and_back_inside_it_bumpless():
 def test_no_hand_over_while_inside_the_domain_and_a_short_excursion_is_tolerated():
     # 4 s out of the domain (a turn's transient) is less than half of the 10 s window
     prim = _Scripted([5.0, 1.0, -1.0], out=(30.0, 34.0))
-    sup = Supervised(prim, _Constant([0.0, 0.0, 0.0]), SupervisorSettings())
+    sup = Supervised(prim, Hold(NAMES, [0.0, 0.0, 0.0]), SupervisorSettings())
     U, mode = _drive(sup, 60.0)
     assert sup.hand_overs == 0 and not mode.any()
     assert prim.command_filter is None  # the hook is not even set while the primary flies
@@ -109,7 +99,7 @@ def test_no_hand_over_while_inside_the_domain_and_a_short_excursion_is_tolerated
 
 def test_the_fallback_must_drive_the_same_inputs():
     prim = _Scripted([0.0, 0.0, 0.0], out=(0.0, 0.0))
-    fb = _Constant([0.0, 0.0, 0.0])
+    fb = Hold(NAMES, [0.0, 0.0, 0.0])
     fb.output_names = ("X", "N", "M")
     with pytest.raises(ValueError, match="same inputs"):
         Supervised(prim, fb)

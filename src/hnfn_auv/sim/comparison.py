@@ -448,6 +448,8 @@ def fly_task(task: Mapping[str, Any]) -> dict[str, Any]:
     out.update({k: m.get(k) for k in EXTRA_METRICS})
     out.update(condition=task["condition"], seed=int(task["seed"]), scenario_seed=int(sc.seed),
                controller=task["controller"], completed=bool(not res.diverged), message=res.message)
+    if hasattr(ctrl, "hand_overs"):  # supervised (control/supervisor.py): its hand-overs to the PID and back
+        out.update(hand_overs=int(ctrl.hand_overs), hand_backs=int(ctrl.hand_backs))
     if task.get("stats") and hasattr(ctrl, "stats"):  # the controller's own counters (benchmarks)
         out["stats"] = ctrl.stats()
     if task.get("keep_series"):
