@@ -421,7 +421,10 @@ def build_compared(kind: str, spec: Mapping[str, Any], sc: Scenario, adaptation:
     if mb is None or kind not in spec:
         raise RuntimeError(f"{kind}: not prepared ({spec.get('missing', {}).get(kind, 'unknown controller')})")
     settings_cls, _, build = mb
-    return build(_identifier(spec["identifier"]), ctx, settings_cls.model_validate(spec[kind]["settings"]), name=kind)
+    ctl = build(_identifier(spec["identifier"]), ctx, settings_cls.model_validate(spec[kind]["settings"]), name=kind)
+    from hnfn_auv.control.supervisor import supervise  # the fallback: the compared PID (docs/control.md)
+
+    return supervise(ctl, ctx, build_compared("pid", spec, sc) if ctl.settings.supervisor.enabled else None)
 
 
 SERIES = ("t", "pitch_error", "yaw_error", "psi_ref", "theta_ref", "turning")
@@ -445,6 +448,8 @@ def fly_task(task: Mapping[str, Any]) -> dict[str, Any]:
     out.update({k: m.get(k) for k in EXTRA_METRICS})
     out.update(condition=task["condition"], seed=int(task["seed"]), scenario_seed=int(sc.seed),
                controller=task["controller"], completed=bool(not res.diverged), message=res.message)
+    if hasattr(ctrl, "hand_overs"):  # supervised (control/supervisor.py): its hand-overs to the PID and back
+        out.update(hand_overs=int(ctrl.hand_overs), hand_backs=int(ctrl.hand_backs))
     if task.get("stats") and hasattr(ctrl, "stats"):  # the controller's own counters (benchmarks)
         out["stats"] = ctrl.stats()
     if task.get("keep_series"):
