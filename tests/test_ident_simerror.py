@@ -89,6 +89,40 @@ def test_gradient_through_the_recursion_matches_finite_differences(records, monk
     assert worst < 1e-5
 
 
+@pytest.mark.parametrize("window", [10, None])
+def test_antecedent_gradient_through_the_recursion_matches_finite_differences(records, monkeypatch, window):
+    """With the antecedents in θ (centres, log-widths) the Jacobian through the recursion is the
+    derivative of the simulated residuals too, block by block (consequents, centres, widths)."""
+    m = _with_residual(records, monkeypatch)
+    u, y = records[0]
+    pb = S._Problem(m, [(u, y, np.zeros((u.shape[0], 0)))], window, [0], antecedents=True)
+    R, nh = m.models_[0].centers_.shape
+    assert pb.nant[0] == 2 * R * nh and pb.n_par == pb.nlin[0] + pb.nw[0] + 2 * R * nh
+    th = pb.get()
+    np.testing.assert_allclose(np.exp(th[-R * nh:]), m.models_[0].sigmas_.ravel())
+    r, J, _ = pb.run(True)
+    r, J = r[0], J[0]
+    h = 1e-6
+    worst = {}
+    for i in range(pb.n_par):
+        t = th.copy()
+        t[i] += h
+        pb.set(t)
+        rp = pb.run(False)[0][0]
+        t[i] -= 2 * h
+        pb.set(t)
+        rm = pb.run(False)[0][0]
+        fd = (rp - rm) / (2 * h)
+        part = "lin" if i < pb.nlin[0] else "W" if i < pb.nlin[0] + pb.nw[0] else "c" if i < pb.n_par - R * nh else "logsigma"
+        err = float(np.max(np.abs(fd - J[:, i])) / (np.max(np.abs(fd)) + 1e-9))
+        worst[part] = max(worst.get(part, 0.0), err)
+    pb.set(th)
+    assert set(worst) == {"lin", "W", "c", "logsigma"}
+    assert max(worst.values()) < 1e-5, worst
+    # the antecedents do move the prediction (the test is not of a flat HNFN)
+    assert np.max(np.abs(J[:, pb.nlin[0] + pb.nw[0]:])) > 1e-6
+
+
 def test_simulation_error_training_lowers_the_free_run_error(records, monkeypatch):
     one_step = _fitted(records, monkeypatch, gradient=False)
     trained = _fitted(records, monkeypatch, gradient=True)
@@ -175,7 +209,7 @@ def test_training_schedule_rejects_a_stage_whose_free_run_diverges_or_sticks(rec
     before = (m.lin_[0].copy(), m.models_[0].weights_.copy(), m._RF.copy())
     assert S.free_run_clip_count(m, recs) == 0
 
-    def unstable(model, recs_, window, iterations, max_rows=None, subs=None):
+    def unstable(model, recs_, window, iterations, max_rows=None, subs=None, **kw):
         ro, N = model._SI[0, 4], model._SI[0, 1]
         model._RF[ro:ro + N, 2] = 0.0
         model._RF[ro + 1, 2] = 0.8  # ỹ(k) enters with 1 + 0.8: the free run grows until the clip holds it

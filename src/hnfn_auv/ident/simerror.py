@@ -38,6 +38,7 @@ __all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_erro
 LM_ITERATIONS = 5      # Levenberg–Marquardt iterations per sub-model and window stage [choice]
 LM_RETRIES = 4         # damping increases per iteration before it gives up [choice]
 _NO_AUX = np.zeros(0)   # the trained models have no aux states (``supports``)
+SIGMA_MIN = 0.1        # the smallest width (normalised units) the antecedent training may reach [choice: a quarter of the smaller σ_init of the candidates]
 NORMAL_ROWS = 4000     # rows of the Gauss–Newton matrix JᵀJ at most (evenly strided) [choice: bounds the cost]
 # The training schedule of the cross-validated selection (``train_schedule``): windows that grow
 # to the full record, (window, Levenberg–Marquardt iterations) per stage, None = the free run.
@@ -52,7 +53,8 @@ def _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dp
     """Prediction of sub-model j from the histories (as ``coupled_step`` step 3); with ``want``
     the HNFN's dŷ/dW (gW) and dŷ/dx (gx) too. ``inside[q]`` = 0.0 where x_q was clipped (the
     regressors and the prediction guard are :mod:`hnfn_auv.ident.kernels`' own).
-    Returns (prediction, y-clip acted, HNFN active)."""
+    Returns (prediction, y-clip acted, HNFN active, the HNFN's normalised output); the
+    normalised firing strengths and rule outputs stay in ``Fnw``, ``yjw``."""
     o = SI[j, 0]
     N = SI[j, 7]  # the regressors the HNFN reads (the others enter the backbone only)
     R = SI[j, 2]
@@ -74,7 +76,7 @@ def _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dp
     b = hy[0, o] if SI[j, 3] == 1 else 0.0
     p = b + lin + SF[j, 2] + SF[j, 3] * yn
     p, acted = clip_prediction(SI, SF, RI, RF, j, p)
-    return p, acted, nonzero
+    return p, acted, nonzero, yn
 
 
 @njit(cache=True)
@@ -85,7 +87,8 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
     and predicts ŷ(k+1) for k = starts[w] .. ends[w]−1 from its own predictions. If ``J`` has
     columns, sub-model j with ``npar[j]`` > 0 gets its block ``J[r, poff[j]:poff[j]+npar[j]]`` =
     dŷ_o(k+1)/dθ_j (o = SI[j, 0]; θ_j = [intercept, coefficient of each regressor, W.ravel() if
-    npar[j] > N + 1]) through its own output's recursion. Returns the number of predictions (of
+    npar[j] > N + 1, then centres c.ravel() and log-widths log σ.ravel() if npar[j] > N + 1 + W.size])
+    through its own output's recursion. Returns the number of predictions (of
     any output) held by the y clip.
     """
     n_sub = SI.shape[0]
@@ -141,7 +144,7 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
                     hu[0, i] = U[k, i]
             for j in range(n_sub):
                 want = jac and npar[j] > 0
-                p, acted, active = _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dphi,
+                p, acted, active, yn_j = _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dphi,
                                                 Lw, Fw, Fnw, yjw, inside, raw)
                 if acted:
                     count += 1
@@ -161,10 +164,25 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
                         for q in range(N):
                             lag = RI[ro + q, 2]
                             g[a + 1 + q] = hu[lag, RI[ro + q, 1]] if RI[ro + q, 0] == 0 else hy[lag, RI[ro + q, 1]]
-                        if nj > N + 1:
+                        nW = 4 * Nh * R if nj > N + 1 else 0
+                        if nW:
                             for m in range(4 * Nh):
                                 for r in range(R):
                                     g[a + N + 1 + m * R + r] = SF[j, 3] * gW[m, r] if active else 0.0
+                        if nj > N + 1 + nW:
+                            # the antecedents: centres c (R, Nh) then log-widths log σ (R, Nh);
+                            # dŷ/dc = Fn_r (y_r − ŷ)(x − c)/v, dŷ/dlog σ = Fn_r (y_r − ŷ) σ² (x − c)²/v², v = σ² + eps
+                            ca, sa, _ = sub_hnfn(SI, cf, sf, wf, j, Nh)
+                            ac = a + N + 1 + nW
+                            asg = ac + R * Nh
+                            for r in range(R):
+                                dr = SF[j, 3] * Fnw[r] * (yjw[r] - yn_j) if active else 0.0
+                                for i in range(Nh):
+                                    sv = sa[r, i] * sa[r, i]
+                                    v = sv + SF[j, 0]
+                                    d = x[i] - ca[r, i]
+                                    g[ac + r * Nh + i] = dr * d / v
+                                    g[asg + r * Nh + i] = dr * sv * d * d / (v * v)
                         # through the recursion: the sub-model's own fed-back output
                         for q in range(N):
                             if RI[ro + q, 0] == 1 and RI[ro + q, 1] == o:
@@ -216,10 +234,11 @@ def window_plan(n: int, L: int, window: int | None) -> tuple[np.ndarray, np.ndar
 class _Problem:
     """The windowed simulation of the sub-models ``subs`` over every record, as residuals of their
     parameters θ = [θ_j for j in subs] (each block: intercept, coefficients, W if the residual
-    HNFN is not zero)."""
+    HNFN is not zero, and with ``antecedents`` its centres and log-widths)."""
 
-    def __init__(self, model, recs, window, subs, max_rows=None):
+    def __init__(self, model, recs, window, subs, max_rows=None, antecedents=False):
         self.m = model
+        self.antecedents = bool(antecedents)
         self.subs = list(subs)
         self.L = model.max_lag + 1
         self.plans = []
@@ -241,7 +260,7 @@ class _Problem:
         n_sub = len(model.submodels)
         self.poff = np.zeros(n_sub, dtype=np.int64)
         self.npar = np.zeros(n_sub, dtype=np.int64)
-        self.nlin, self.pure, self.out = {}, {}, {}
+        self.nlin, self.nw, self.nant, self.pure, self.out = {}, {}, {}, {}, {}
         off = 0
         for j in self.subs:
             N = len(model.submodels[j].regressors)
@@ -250,7 +269,9 @@ class _Problem:
             self.nlin[j] = N + 1
             self.out[j] = model.output_names.index(model.submodels[j].output)
             self.poff[j] = off
-            self.npar[j] = N + 1 + (0 if self.pure[j] else model.models_[j].weights_.size)
+            self.nw[j] = 0 if self.pure[j] else int(model.models_[j].weights_.size)
+            self.nant[j] = 2 * int(model.models_[j].centers_.size) if (self.antecedents and self.nw[j]) else 0
+            self.npar[j] = N + 1 + self.nw[j] + self.nant[j]
             off += int(self.npar[j])
         self.n_par = off
         tg = np.vstack([p[4] for p in self.plans]) if self.plans else np.zeros((0, model.n_outputs))
@@ -268,7 +289,11 @@ class _Problem:
             b[0] = m._SF[j, 8]
             b[1:N + 1] = m._RF[ro:ro + N, 2]
             if not self.pure[j]:
-                b[N + 1:] = m._wf[wo:wo + 4 * nh * R]
+                b[N + 1:N + 1 + self.nw[j]] = m._wf[wo:wo + 4 * nh * R]
+            if self.nant[j]:
+                a = N + 1 + self.nw[j]
+                b[a:a + R * nh] = m._cf[co:co + R * nh]
+                b[a + R * nh:] = np.log(m._sf[co:co + R * nh])
         return th
 
     def set(self, th: np.ndarray) -> None:
@@ -279,7 +304,11 @@ class _Problem:
             m._SF[j, 8] = b[0]
             m._RF[ro:ro + N, 2] = b[1:N + 1]
             if not self.pure[j]:
-                m._wf[wo:wo + 4 * nh * R] = b[N + 1:]
+                m._wf[wo:wo + 4 * nh * R] = b[N + 1:N + 1 + self.nw[j]]
+            if self.nant[j]:
+                a = N + 1 + self.nw[j]
+                m._cf[co:co + R * nh] = b[a:a + R * nh]
+                m._sf[co:co + R * nh] = np.exp(b[a + R * nh:])
 
     def run(self, jac: bool):
         """Residuals {j: normalised window errors of sub-model j's output}, Jacobian blocks
@@ -306,17 +335,21 @@ class _Problem:
         return res, jb, clip
 
 
-def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS, subs=None, max_rows=None) -> dict:
+def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS, subs=None, max_rows=None,
+                           antecedents: bool = False) -> dict:
     """Levenberg–Marquardt on the windowed simulation error (module docstring), all sub-models
     together with a block-diagonal Gauss–Newton matrix (each block: one sub-model's parameters
     against its own output's error; exact for a single output). A trial is kept if it lowers
     the total cost. The model's packed arrays are changed in place and written back into
     ``lin_`` and the HNFNs' ``weights_``. Returns per output the cost before and after (mean
     square of the normalised window error, ridge term included). ``subs``: train only these
-    sub-models (default all); ``max_rows``: thin the windows to about that many rows."""
+    sub-models (default all); ``max_rows``: thin the windows to about that many rows;
+    ``antecedents``: the residual HNFNs' centres and log-widths are trained too (no ridge on them;
+    every trial's widths held at ``SIGMA_MIN`` or above and its centres inside the regressors'
+    clip range ±x_clip, where the HNFN's inputs live)."""
     if not supports(model):
         raise ValueError("simulation-error training: only input and output regressors are supported (no aux states)")
-    pb = _Problem(model, recs, window, range(len(model.submodels)) if subs is None else subs, max_rows)
+    pb = _Problem(model, recs, window, range(len(model.submodels)) if subs is None else subs, max_rows, antecedents)
     subs = [j for j in pb.subs if pb.mask[j].sum() >= pb.npar[j] + 10]
     if not pb.plans or not subs:
         return {}
@@ -328,13 +361,17 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
     for j in subs:
         nl = pb.nlin[j]
         nrow[j] = res[j].size
-        lam[j] = float(getattr(model.models_[j], "ridge", 1e-6)) * float(np.mean(np.sum(jb[j][:, nl:] ** 2, axis=1))) \
-            if pb.npar[j] > nl else 0.0
+        lam[j] = float(getattr(model.models_[j], "ridge", 1e-6)) * float(np.mean(np.sum(jb[j][:, nl:nl + pb.nw[j]] ** 2, axis=1))) \
+            if pb.nw[j] else 0.0
+    wpart = {j: slice(pb.nlin[j], pb.nlin[j] + pb.nw[j]) for j in subs}  # the consequents (the ridge's part)
+    lo, hi = _antecedent_bounds(pb, subs)
+    if lo is not None:  # the start is always feasible
+        lo, hi = np.minimum(lo, th), np.maximum(hi, th)
 
     def costs(res_, th_):
         out = {}
         for j in subs:
-            w = th_[pb.block(j)][pb.nlin[j]:]
+            w = th_[pb.block(j)][wpart[j]]
             out[j] = (float(res_[j] @ res_[j]) + lam[j] * float(w @ w)) / nrow[j]
         return out
 
@@ -352,10 +389,10 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
             f = nrow[j] / rj.size  # the normal equations of a row subset, scaled to all rows
             H = f * (Jj.T @ Jj)
             g = f * (Jj.T @ rj)
-            if pb.npar[j] > nl:
-                idx = np.arange(nl, pb.npar[j])
+            if pb.nw[j]:
+                idx = np.arange(nl, nl + pb.nw[j])
                 H[idx, idx] += lam[j]
-                g[nl:] += lam[j] * th[pb.block(j)][nl:]
+                g[wpart[j]] += lam[j] * th[pb.block(j)][wpart[j]]
             d = np.diag(H).copy()
             d[~(d > 0)] = 1.0
             systems[j] = (H, g, d)
@@ -365,6 +402,8 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
             try:
                 for j, (H, g, d) in systems.items():
                     trial[pb.block(j)] += np.linalg.solve(H + mu * np.diag(d), -g)
+                if lo is not None:
+                    np.clip(trial, lo, hi, out=trial)
             except np.linalg.LinAlgError:
                 mu *= 10.0
                 continue
@@ -384,19 +423,20 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
     return {model.submodels[j].output: {"cost_before": c0[j], "cost_after": c[j]} for j in subs}
 
 
-def train_schedule(model, recs, stages=TRAIN_STAGES, max_rows=None) -> list[dict]:
+def train_schedule(model, recs, stages=TRAIN_STAGES, max_rows=None, antecedents: bool = False) -> list[dict]:
     """Simulation-error training of ``model`` on ``recs`` through ``stages`` ((window, iterations)
     each; None = the free run), every stage starting from the model kept so far, with the
     **stability guard**: a stage is kept only if the free run over ``recs`` stays finite and the
     prediction guard holds it no more often than before the stage (a model whose free run sticks
     at the clip or diverges is never accepted). ``max_rows`` thins the windows (not the free
-    run). Returns per stage {window, kept, guard (free-run predictions held), cost}."""
+    run); ``antecedents`` trains the residual HNFNs' centres and widths too. Returns per stage
+    {window, kept, guard (free-run predictions held), cost, antecedents}."""
     out = []
     clip0, ok0 = _guard(model, recs)
     for w, it in stages:
         old_lin = [l.copy() for l in model.lin_]
-        old_W = [m.weights_.copy() for m in model.models_]
-        cost = train_simulation_error(model, recs, w, it, max_rows=None if w is None else max_rows)
+        old = [(m.weights_, m.centers_, m.sigmas_) for m in model.models_]  # _write_back makes new arrays
+        cost = train_simulation_error(model, recs, w, it, max_rows=None if w is None else max_rows, antecedents=antecedents)
         model._pack()
         clip1, ok1 = _guard(model, recs)
         kept = ok1 and (clip1 <= clip0 or not ok0)
@@ -404,11 +444,11 @@ def train_schedule(model, recs, stages=TRAIN_STAGES, max_rows=None) -> list[dict
             clip0, ok0 = clip1, ok1
         else:
             model.lin_ = old_lin
-            for m, W in zip(model.models_, old_W):
-                m.weights_ = W
+            for m, (W, c, sg) in zip(model.models_, old):
+                m.weights_, m.centers_, m.sigmas_ = W, c, sg
             model._pack()
         out.append({"window": "free_run" if w is None else int(w), "kept": bool(kept), "guard_free_run": int(clip1),
-                    "cost": cost})
+                    "cost": cost, "antecedents": bool(antecedents)})
     return out
 
 
@@ -434,11 +474,36 @@ def _rows(n: int) -> np.ndarray:
 
 
 def _write_back(model) -> None:
-    """Copy the packed linear coefficients and consequents back into ``lin_`` / ``weights_``."""
+    """Copy the packed linear coefficients, consequents and antecedents back into ``lin_`` and the
+    HNFNs' ``weights_``, ``centers_``, ``sigmas_`` (new arrays: an HNFN shared with other
+    candidates is never changed in place)."""
     for j, sm in enumerate(model.submodels):
         _, N, R, _, ro, co, wo, nh = model._SI[j]
         model.lin_[j] = np.concatenate([[model._SF[j, 8]], model._RF[ro:ro + N, 2]])
-        model.models_[j].weights_ = np.ascontiguousarray(model._wf[wo:wo + 4 * nh * R].reshape(4 * nh, R)).copy()
+        h = model.models_[j]
+        h.weights_ = np.ascontiguousarray(model._wf[wo:wo + 4 * nh * R].reshape(4 * nh, R)).copy()
+        if R * nh:
+            h.centers_ = model._cf[co:co + R * nh].reshape(R, nh).copy()
+            h.sigmas_ = model._sf[co:co + R * nh].reshape(R, nh).copy()
+
+
+def _antecedent_bounds(pb, subs):
+    """Elementwise bounds of θ for the trained antecedents (None if there are none): log σ ≥
+    log ``SIGMA_MIN``, centres within ±x_clip (unbounded if the model does not clip)."""
+    if not any(pb.nant[j] for j in subs):
+        return None, None
+    lo = np.full(pb.n_par, -np.inf)
+    hi = np.full(pb.n_par, np.inf)
+    xc = float(pb.m.x_clip)
+    for j in subs:
+        if not pb.nant[j]:
+            continue
+        a = int(pb.poff[j]) + pb.nlin[j] + pb.nw[j]
+        h = pb.nant[j] // 2
+        if xc > 0:
+            lo[a:a + h], hi[a:a + h] = -xc, xc
+        lo[a + h:a + 2 * h] = np.log(SIGMA_MIN)
+    return lo, hi
 
 
 def free_run(model, U, Y) -> tuple[np.ndarray, int]:
