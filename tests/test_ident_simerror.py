@@ -223,3 +223,93 @@ def test_training_schedule_rejects_a_stage_whose_free_run_diverges_or_sticks(rec
     np.testing.assert_array_equal(m.models_[0].weights_, before[1])
     np.testing.assert_array_equal(m._RF, before[2])
     assert S.free_run_clip_count(m, recs) == 0
+
+
+def test_antecedent_stages_lower_their_cost_within_the_bounds_and_keep_the_guard(records):
+    """The antecedent stages after the schedule: every kept stage lowers the cost it trains (the
+    windowed simulation error plus both ridges), the widths stay within [SIGMA_MIN, SIGMA_MAX] and
+    the centres within the clip range, the antecedents do move, the guard never acts, and the
+    HNFN object the candidate was built from (shared with other candidates) is not changed."""
+    m, recs = _one_step_residual_fit(records)
+    shared = m.models_[0]
+    c_shared, s_shared = shared.centers_.copy(), shared.sigmas_.copy()
+    import copy
+
+    m.models_[0] = copy.deepcopy(shared)
+    S.train_schedule(m, recs)
+    c0, s0 = m.models_[0].centers_.copy(), m.models_[0].sigmas_.copy()
+    stages = S.train_schedule(m, recs, S.ANTECEDENT_STAGES, antecedents=True)
+    assert all(st["antecedents"] for st in stages) and any(st["kept"] for st in stages)
+    for st in stages:
+        if st["kept"] and st["cost"]:
+            assert st["cost"]["y"]["cost_after"] <= st["cost"]["y"]["cost_before"]
+    h = m.models_[0]
+    assert np.all(h.sigmas_ >= S.SIGMA_MIN * (1 - 1e-12)) and np.all(h.sigmas_ <= S.SIGMA_MAX * (1 + 1e-12))
+    assert np.all(np.abs(h.centers_) <= m.x_clip + 1e-12)
+    assert not (np.allclose(h.centers_, c0) and np.allclose(h.sigmas_, s0))
+    # packed and written back alike
+    np.testing.assert_array_equal(m._sf[:h.sigmas_.size], h.sigmas_.ravel())
+    assert S.free_run_clip_count(m, recs) == 0
+    np.testing.assert_array_equal(shared.centers_, c_shared)
+    np.testing.assert_array_equal(shared.sigmas_, s_shared)
+
+
+def test_free_run_stage_of_a_long_record_is_trained_on_capped_windows(records, monkeypatch):
+    """``free_run_rows``: on records longer than the cap the free-run stage simulates windows of
+    FREE_RUN_WINDOW samples, about the cap in rows (the guard still runs the whole free run)."""
+    m, recs = _one_step_residual_fit(records)
+    seen = []
+    real = S.train_simulation_error
+
+    def spy(model, recs_, window, iterations, max_rows=None, **kw):
+        pb = S._Problem(model, recs_, window, [0], max_rows)
+        seen.append((window, sum(p[4].shape[0] for p in pb.plans)))
+        return real(model, recs_, window, iterations, max_rows=max_rows, **kw)
+
+    monkeypatch.setattr(S, "FREE_RUN_WINDOW", 100)
+    monkeypatch.setattr(S, "train_simulation_error", spy)
+    stages = S.train_schedule(m, recs, ((None, 2),), free_run_rows=300)
+    assert stages[0]["rows_capped"] == 300
+    assert seen[0][0] == 100 and 200 <= seen[0][1] <= 400, seen
+    seen.clear()
+    stages = S.train_schedule(m, recs, ((None, 2),), free_run_rows=10_000)  # under the cap: the whole free run
+    assert "rows_capped" not in stages[0] and seen[0][0] is None
+
+
+def test_antecedent_variant_competes_in_the_cv_and_is_never_worse_than_without(monkeypatch):
+    """The cross-validated selection offers the antecedent stages as a variant of its best trained
+    candidates with a residual (continued from their schedule-trained fold models): the other
+    candidates' CV scores are exactly those of the selection without the variant, and the chosen
+    candidate's CV score is never worse than without it (lower only if the variant is chosen)."""
+    from hnfn_auv.ident import crossval as C
+
+    rng = np.random.default_rng(2)
+    u = _input(rng, 800, 9) * 2.0 - 1.0
+    y = np.zeros(u.size)
+    for k in range(u.size - 1):
+        y[k + 1] = 0.7 * y[k] + np.tanh(2.0 * u[k])
+    y = (y + 0.02 * rng.standard_normal(u.size))[:, None]
+
+    def run(top):
+        monkeypatch.setattr(C, "CV_ANT_TOP", top)
+        def make(n):
+            m = backbone_identifier(("u",), ("y",), 1.0, n, hnfn={"max_rules": 3})
+            m.hnfn_candidates = list(m.hnfn_candidates)[:2]  # a smaller search: the test's time
+            return m
+
+        return C.select_cv(make, [u[:600, None]], [y[:600]], [u[600:, None]], [y[600:]], lags=(1,))
+
+    top = C.CV_ANT_TOP
+    m1, t1 = run(top)
+    m0, t0 = run(0)
+    ant = [k for k in t1 if k.endswith("+antecedents")]
+    assert 1 <= len(ant) <= top and not any(k.endswith("+antecedents") for k in t0)
+    assert set(t1) - set(ant) == set(t0)
+    for k in t0:
+        assert t1[k]["fold_scores"] == t0[k]["fold_scores"], k
+    s1, s0 = m1.selection_["cv_score_chosen"], m0.selection_["cv_score_chosen"]
+    assert s1 <= s0
+    if m1.selection_["chosen"].endswith("+antecedents"):
+        assert s1 < s0 and m1.sim_training_["kept"][-1]["antecedents"]
+    else:
+        assert s1 == s0 and m1.selection_["chosen"] == m0.selection_["chosen"]

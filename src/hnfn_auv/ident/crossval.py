@@ -19,7 +19,11 @@ cross-validation"):
   residual's consequents jointly on windows that grow to the free run, ``TRAIN_STAGES``, with the
   stability guard), in every fold on its training records: the best pure backbone first, then
   the others feed by feed in turn, each feed's by CV score as fitted, within a fixed compute
-  budget (``CV_TRAIN_BUDGET``).
+  budget (``CV_TRAIN_BUDGET``; a long record's free-run stage trained on windows, about
+  ``simerror.FREE_RUN_ROWS`` rows, and counted so). The ``CV_ANT_TOP`` best schedule-trained
+  candidates with a residual also compete after the **antecedent stages**
+  (``simerror.ANTECEDENT_STAGES``: centres and widths of the residual HNFN trained too,
+  continued from each fold's schedule-trained model): a variant, chosen only by its CV score.
 * **Score.** Free-run RMSE of every output on the held block, divided by the output's standard
   deviation over the whole estimation record; per fold the root mean square over the outputs;
   the CV score is the mean over the folds. Every candidate, whatever its lag, starts from the
@@ -60,6 +64,11 @@ CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: w
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
 CV_WINDOWS: tuple = (10, 40)  # the short training: windows of these lengths, rows thinned, on each fold's training records
 SHORT, SCHEDULE = 1, 2   # the two trainings in the selection: short (CV_WINDOWS), the whole schedule (simerror.TRAIN_STAGES)
+# the whole schedule followed by the antecedent stages (simerror.ANTECEDENT_STAGES: centres and widths trained too)
+ANTECEDENT = 3
+CV_ANT_TOP = 2           # candidates with a residual that also compete after the antecedent stages (the best by CV score after the schedule, admissible first) [choice: speed budget]
+_TRAINED_LABEL = {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error",
+                  ANTECEDENT: " +simulation-error +antecedents"}
 # simulation-error training in the selection: at most this many training-record rows × sub-models,
 # summed over the folds and the trained candidates (the best pure backbone is always trained)
 # [choice: a compute budget, the same for every data set; a one-output record of a few thousand
@@ -92,8 +101,10 @@ def blocked_folds(n1s: Sequence[int], n2s: Sequence[int], k: int = CV_FOLDS) -> 
 def _train(m, recs, kind=None) -> None:
     """Simulation-error training of a candidate on ``recs`` (in every fold on its training records,
     and in the final refit on the estimation records): ``SHORT`` the short training (windows
-    ``CV_WINDOWS``, no acceptance test inside), ``SCHEDULE`` the whole schedule with its guard."""
-    from hnfn_auv.ident.simerror import train_schedule, train_simulation_error
+    ``CV_WINDOWS``, no acceptance test inside), ``SCHEDULE`` the whole schedule with its guard,
+    ``ANTECEDENT`` the schedule and then the antecedent stages (:func:`_train_antecedents`). The
+    free-run stages of long records are trained on windows (``simerror.FREE_RUN_ROWS``)."""
+    from hnfn_auv.ident.simerror import FREE_RUN_ROWS, train_schedule, train_simulation_error
 
     if (kind or SHORT) == SHORT:
         for w in CV_WINDOWS:
@@ -101,7 +112,17 @@ def _train(m, recs, kind=None) -> None:
         m._pack()
         m.sim_training_ = {"stages": [{"window": w, "kept": True} for w in CV_WINDOWS]}
     else:
-        m.sim_training_ = {"stages": train_schedule(m, recs, max_rows=SELECTION_ROWS)}
+        m.sim_training_ = {"stages": train_schedule(m, recs, max_rows=SELECTION_ROWS, free_run_rows=FREE_RUN_ROWS)}
+        if kind == ANTECEDENT:
+            _train_antecedents(m, recs)
+
+
+def _train_antecedents(m, recs) -> None:
+    """The antecedent stages on a model trained by the whole schedule (appended to its stages)."""
+    from hnfn_auv.ident.simerror import ANTECEDENT_STAGES, FREE_RUN_ROWS, train_schedule
+
+    st = train_schedule(m, recs, ANTECEDENT_STAGES, max_rows=SELECTION_ROWS, antecedents=True, free_run_rows=FREE_RUN_ROWS)
+    m.sim_training_ = {"stages": list(m.sim_training_["stages"]) + st}
 
 
 def _within_one_se(fold_scores: dict) -> list:
@@ -194,7 +215,11 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         for i in range(K):
             m = lg.models[i]
             apply(m, lg.options[i], combo)
-            if trained:
+            if trained == ANTECEDENT:  # continues from the candidate's schedule-trained fold model
+                m = copy.deepcopy(fold_models[(key, combo, SCHEDULE)][i])
+                _train_antecedents(m, pieces(m, fl[i]["train"]))
+                out.append(m)
+            elif trained:
                 m = copy.deepcopy(m)
                 _train(m, pieces(m, fl[i]["train"]), trained)
                 out.append(m)
@@ -207,6 +232,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
 
     pool: dict = {}  # (key, combo, trained) -> E
     last_trained: dict = {}  # (key, combo, training) -> the trained model of the last fold
+    fold_models: dict = {}  # (key, combo, SCHEDULE) -> the schedule-trained model of every fold
 
     def add(key, combo, trained=False):
         if (key, combo, trained) not in pool:
@@ -214,6 +240,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
             pool[(key, combo, trained)] = E
             if trained:
                 last_trained[(key, combo, trained)] = ms[-1]
+            if trained == SCHEDULE:
+                fold_models[(key, combo, trained)] = ms
         return pool[(key, combo, trained)]
 
     # 2. the reference and the ARX baseline: ARX(n, n) = the pure backbone of lag n, n chosen by the
@@ -266,14 +294,24 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         group = lambda k: next(((i - 1) % nf + 1 for i in k[1] if i), 0)  # noqa: E731
         queues = [[k for k in ranked if group(k) == g and k not in pure[:1]] for g in range(nf + 1)]
         order = pure[:1] + [q[i] for i in range(max(map(len, queues))) for q in queues if i < len(q)]
+        from hnfn_auv.ident.simerror import FREE_RUN_ROWS
+
         spent = 0
+        # the rows a candidate's training simulates: its folds' training rows, the free run capped (simerror.FREE_RUN_ROWS)
+        cost = sum(min(sum(b - a for _, a, b in f["train"]), FREE_RUN_ROWS) for f in fl) * n_sub
         for key, combo, _ in order:
-            cost = sum(sum(b - a for _, a, b in f["train"]) for f in fl) * n_sub
             if spent and spent + cost > CV_TRAIN_BUDGET:
                 break
             spent += cost
             say(f"lag {key}: simulation-error training (whole schedule) in every fold")
             add(key, combo, SCHEDULE)
+        # (c) the best trained candidates with a residual (admissible first, then by CV score) also
+        #     after the antecedent stages, continued from their schedule-trained fold models
+        with_res = sorted((k for k in pool if k[2] == SCHEDULE and k[1] != zero and np.isfinite(summary(pool[k])[0])),
+                          key=lambda k: (not admissible(pool[k]), summary(pool[k])[0]))
+        for key, combo, _ in with_res[:CV_ANT_TOP]:
+            say(f"lag {key}: simulation-error training of the antecedents in every fold")
+            add(key, combo, ANTECEDENT)
 
     # 5. choice: the admissible candidate with the lowest CV score
     def n_params(key, combo):
@@ -295,7 +333,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         key, combo, trained = k
         lab = fitted[key].models[-1].candidate_labels_
         parts = ",".join(lab[i] if i < len(lab) else str(i) for i in combo)
-        return f"lag {key} [{parts}]" + {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error"}[trained]
+        return f"lag {key} [{parts}]" + _TRAINED_LABEL[trained]
 
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
                         "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
@@ -326,17 +364,21 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
         "fold_blocks": [{"train": f["train"], "held": f["held"]} for f in fl],
         "best": label(b), "chosen": label(chosen), "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
-        "residual": {sm.output: (lab[i] if i else "none") + {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error"}[trained]
+        "residual": {sm.output: (lab[i] if i else "none") + _TRAINED_LABEL[trained]
                      for sm, i in zip(model.submodels, combo)},
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
     }
     n_trained = sum(1 for k in pool if k[2] == SCHEDULE)
+    n_ant = sum(1 for k in pool if k[2] == ANTECEDENT)
     if trained:
-        model.sim_training_ = {"kept": [{"window": st["window"], "method": "gradient", "cv": True} for st in model.sim_training_["stages"]
-                                        if st["kept"]], "stages": model.sim_training_["stages"], "candidates_trained": n_trained}
+        model.sim_training_ = {"kept": [{"window": st["window"], "method": "gradient", "cv": True,
+                                         "antecedents": bool(st.get("antecedents", False))}
+                                        for st in model.sim_training_["stages"] if st["kept"]],
+                               "stages": model.sim_training_["stages"], "candidates_trained": n_trained,
+                               "candidates_trained_antecedents": n_ant}
     else:
-        model.sim_training_ = {"kept": [], "candidates_trained": n_trained}
+        model.sim_training_ = {"kept": [], "candidates_trained": n_trained, "candidates_trained_antecedents": n_ant}
     model.lags_tried_ = tried
     model.arx_reference_ = {"na": int(ref_key), "nb": int(ref_key), "lag": ref_key, "rule": "blocked cross-validation, 1-SE",
                             "cv_nrmse": ref.tolist(), "cv_score_by_lag": {str(k): arx_rows[k][0] for k in fitted},

@@ -7,8 +7,10 @@ then feeds back its own predictions; a window as long as the record is the free 
 parameters that enter the prediction linearly — the backbone's intercept and coefficients and
 the residual HNFN's consequents W — are fitted to the windowed simulation error by
 Levenberg–Marquardt with the exact gradient *through the recursion* (forward sensitivities:
-dŷ(k+1)/dθ = ∂f/∂θ + Σ_lag ∂f/∂ỹ(k−lag) · dỹ(k−lag)/dθ). The antecedents (centres, widths)
-stay as the structure stage placed them.
+dŷ(k+1)/dθ = ∂f/∂θ + Σ_lag ∂f/∂ỹ(k−lag) · dỹ(k−lag)/dθ). With ``antecedents`` the residual
+HNFN's centres and log-widths join θ (the antecedent stages, ``ANTECEDENT_STAGES``; widths
+bounded, a ridge toward the structure stage's placement); otherwise they stay as the structure
+stage placed them.
 
 One sub-model is trained at a time (block coordinates): its gradient follows its own output
 through the recursion and holds the other outputs' simulated values fixed, so it is the exact
@@ -33,12 +35,19 @@ from hnfn_auv.hnfn.kernels import forward_details_r, output_gradients_ws
 from hnfn_auv.ident.kernels import clip_prediction, sub_hnfn, sub_regressors
 
 __all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_error", "train_schedule", "supports", "LM_ITERATIONS",
-           "TRAIN_STAGES"]
+           "TRAIN_STAGES", "ANTECEDENT_STAGES", "FREE_RUN_ROWS", "FREE_RUN_WINDOW", "SIGMA_MIN"]
 
 LM_ITERATIONS = 5      # Levenberg–Marquardt iterations per sub-model and window stage [choice]
 LM_RETRIES = 4         # damping increases per iteration before it gives up [choice]
+LM_MU0 = 1e-3          # the initial damping (relative to diag JᵀJ) [choice]
+# with the antecedents the problem is far more nonlinear: a larger initial damping and more
+# increases before an iteration gives up [choice: measured 2026-12-16 on N–P 4's estimation
+# records, with 1e-3 and 4 every antecedent trial was rejected, docs/benchmarks.md]
+LM_MU0_ANTECEDENTS = 1e-2
+LM_RETRIES_ANTECEDENTS = 10
 _NO_AUX = np.zeros(0)   # the trained models have no aux states (``supports``)
 SIGMA_MIN = 0.1        # the smallest width (normalised units) the antecedent training may reach [choice: a quarter of the smaller σ_init of the candidates]
+SIGMA_MAX = 100.0      # and the largest (a rule that wide is flat over the clip range; bounds the step) [choice]
 NORMAL_ROWS = 4000     # rows of the Gauss–Newton matrix JᵀJ at most (evenly strided) [choice: bounds the cost]
 # The training schedule of the cross-validated selection (``train_schedule``): windows that grow
 # to the full record, (window, Levenberg–Marquardt iterations) per stage, None = the free run.
@@ -46,6 +55,17 @@ NORMAL_ROWS = 4000     # rows of the Gauss–Newton matrix JᵀJ at most (evenly
 # windows first are a continuation path — their error surface is smoother and has fewer poor
 # local minima than the free run's — not alternative models]
 TRAIN_STAGES: tuple = ((10, 8), (40, 8), (160, 8), (None, 8))
+# The antecedent stages: after ``TRAIN_STAGES``, the residual HNFNs' centres and widths are trained
+# with everything else, on the longest window and then the free run [choice: a continuation of the
+# schedule from its end point, where the consequents are already fitted for the simulation error;
+# the cross-validated selection decides whether the result is used, ``crossval.ANTECEDENT``]
+ANTECEDENT_STAGES: tuple = ((160, 8), (None, 8))
+# On a long record the free-run stage simulates windows of ``FREE_RUN_WINDOW`` samples, evenly
+# strided, about ``FREE_RUN_ROWS`` rows in all, instead of the whole record (``train_schedule``,
+# ``free_run_rows``); the stability guard still runs the whole free run [choice: the cost of a
+# stage bounded for every record; 2000 samples is many times the memory of the records we have]
+FREE_RUN_ROWS = 6000
+FREE_RUN_WINDOW = 2000
 
 
 @njit(cache=True)
@@ -336,7 +356,7 @@ class _Problem:
 
 
 def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS, subs=None, max_rows=None,
-                           antecedents: bool = False) -> dict:
+                           antecedents: bool = False, anchor=None) -> dict:
     """Levenberg–Marquardt on the windowed simulation error (module docstring), all sub-models
     together with a block-diagonal Gauss–Newton matrix (each block: one sub-model's parameters
     against its own output's error; exact for a single output). A trial is kept if it lowers
@@ -344,9 +364,12 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
     ``lin_`` and the HNFNs' ``weights_``. Returns per output the cost before and after (mean
     square of the normalised window error, ridge term included). ``subs``: train only these
     sub-models (default all); ``max_rows``: thin the windows to about that many rows;
-    ``antecedents``: the residual HNFNs' centres and log-widths are trained too (no ridge on them;
-    every trial's widths held at ``SIGMA_MIN`` or above and its centres inside the regressors'
-    clip range ±x_clip, where the HNFN's inputs live)."""
+    ``antecedents``: the residual HNFNs' centres and log-widths are trained too, with the
+    consequents' relative ridge pulling them toward ``anchor`` ({sub-model: [c.ravel(), log
+    σ.ravel()]}, default their values at the start) — the structure stage's placement is the
+    prior, as zero is the consequents' — every trial's widths held in [``SIGMA_MIN``,
+    ``SIGMA_MAX``] and its centres inside the regressors' clip range ±x_clip, where the HNFN's
+    inputs live."""
     if not supports(model):
         raise ValueError("simulation-error training: only input and output regressors are supported (no aux states)")
     pb = _Problem(model, recs, window, range(len(model.submodels)) if subs is None else subs, max_rows, antecedents)
@@ -364,6 +387,11 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
         lam[j] = float(getattr(model.models_[j], "ridge", 1e-6)) * float(np.mean(np.sum(jb[j][:, nl:nl + pb.nw[j]] ** 2, axis=1))) \
             if pb.nw[j] else 0.0
     wpart = {j: slice(pb.nlin[j], pb.nlin[j] + pb.nw[j]) for j in subs}  # the consequents (the ridge's part)
+    apart = {j: slice(pb.nlin[j] + pb.nw[j], int(pb.npar[j])) for j in subs}  # the antecedents
+    a0 = {j: (np.asarray(anchor[j], dtype=float) if anchor is not None and j in anchor else th[pb.block(j)][apart[j]].copy())
+          for j in subs if pb.nant[j]}
+    lam_a = {j: float(getattr(model.models_[j], "ridge", 1e-6)) * float(np.mean(np.sum(jb[j][:, apart[j]] ** 2, axis=1)))
+             for j in a0}
     lo, hi = _antecedent_bounds(pb, subs)
     if lo is not None:  # the start is always feasible
         lo, hi = np.minimum(lo, th), np.maximum(hi, th)
@@ -372,7 +400,11 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
         out = {}
         for j in subs:
             w = th_[pb.block(j)][wpart[j]]
-            out[j] = (float(res_[j] @ res_[j]) + lam[j] * float(w @ w)) / nrow[j]
+            out[j] = float(res_[j] @ res_[j]) + lam[j] * float(w @ w)
+            if j in a0:
+                da = th_[pb.block(j)][apart[j]] - a0[j]
+                out[j] += lam_a[j] * float(da @ da)
+            out[j] /= nrow[j]
         return out
 
     def total(cs):
@@ -380,7 +412,8 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
 
     c0 = c = costs(res, th)
     sub_rows = {j: _rows(nrow[j]) for j in subs}
-    mu = 1e-3
+    mu = LM_MU0_ANTECEDENTS if lo is not None else LM_MU0
+    retries = LM_RETRIES_ANTECEDENTS if lo is not None else LM_RETRIES
     for _ in range(iterations):
         c_prev = total(c)
         systems = {}
@@ -393,11 +426,15 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
                 idx = np.arange(nl, nl + pb.nw[j])
                 H[idx, idx] += lam[j]
                 g[wpart[j]] += lam[j] * th[pb.block(j)][wpart[j]]
+            if j in a0:
+                idx = np.arange(apart[j].start, apart[j].stop)
+                H[idx, idx] += lam_a[j]
+                g[apart[j]] += lam_a[j] * (th[pb.block(j)][apart[j]] - a0[j])
             d = np.diag(H).copy()
             d[~(d > 0)] = 1.0
             systems[j] = (H, g, d)
         improved = False
-        for _ in range(LM_RETRIES):
+        for _ in range(retries):
             trial = th.copy()
             try:
                 for j, (H, g, d) in systems.items():
@@ -423,20 +460,32 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
     return {model.submodels[j].output: {"cost_before": c0[j], "cost_after": c[j]} for j in subs}
 
 
-def train_schedule(model, recs, stages=TRAIN_STAGES, max_rows=None, antecedents: bool = False) -> list[dict]:
+def train_schedule(model, recs, stages=TRAIN_STAGES, max_rows=None, antecedents: bool = False,
+                   free_run_rows: int | None = None) -> list[dict]:
     """Simulation-error training of ``model`` on ``recs`` through ``stages`` ((window, iterations)
     each; None = the free run), every stage starting from the model kept so far, with the
     **stability guard**: a stage is kept only if the free run over ``recs`` stays finite and the
     prediction guard holds it no more often than before the stage (a model whose free run sticks
     at the clip or diverges is never accepted). ``max_rows`` thins the windows (not the free
-    run); ``antecedents`` trains the residual HNFNs' centres and widths too. Returns per stage
-    {window, kept, guard (free-run predictions held), cost, antecedents}."""
+    run); ``antecedents`` trains the residual HNFNs' centres and widths too; ``free_run_rows``:
+    on records of more rows than that the free-run stage is trained on windows of
+    ``FREE_RUN_WINDOW`` samples, about ``free_run_rows`` rows (the guard is always the whole free
+    run). Returns per stage {window, kept, guard (free-run predictions held), cost, antecedents}."""
     out = []
     clip0, ok0 = _guard(model, recs)
+    L = model.max_lag + 1
+    n_rows = sum(max(U.shape[0] - L, 0) for U, _, _ in recs)
+    capped = free_run_rows is not None and n_rows > free_run_rows
+    anchor = _antecedents(model) if antecedents else None
     for w, it in stages:
         old_lin = [l.copy() for l in model.lin_]
         old = [(m.weights_, m.centers_, m.sigmas_) for m in model.models_]  # _write_back makes new arrays
-        cost = train_simulation_error(model, recs, w, it, max_rows=None if w is None else max_rows, antecedents=antecedents)
+        if w is None and capped:
+            cost = train_simulation_error(model, recs, FREE_RUN_WINDOW, it, max_rows=free_run_rows, antecedents=antecedents,
+                                          anchor=anchor)
+        else:
+            cost = train_simulation_error(model, recs, w, it, max_rows=None if w is None else max_rows, antecedents=antecedents,
+                                          anchor=anchor)
         model._pack()
         clip1, ok1 = _guard(model, recs)
         kept = ok1 and (clip1 <= clip0 or not ok0)
@@ -448,8 +497,13 @@ def train_schedule(model, recs, stages=TRAIN_STAGES, max_rows=None, antecedents:
                 m.weights_, m.centers_, m.sigmas_ = W, c, sg
             model._pack()
         out.append({"window": "free_run" if w is None else int(w), "kept": bool(kept), "guard_free_run": int(clip1),
-                    "cost": cost, "antecedents": bool(antecedents)})
+                    "cost": cost, "antecedents": bool(antecedents), **({"rows_capped": int(free_run_rows)} if w is None and capped else {})})
     return out
+
+
+def _antecedents(model) -> dict:
+    """{sub-model: [c.ravel(), log σ.ravel()]} of the residual HNFNs (the anchor of the antecedent stages)."""
+    return {j: np.concatenate([np.ravel(h.centers_), np.log(np.ravel(h.sigmas_))]) for j, h in enumerate(model.models_)}
 
 
 def _guard(model, recs) -> tuple[int, bool]:
@@ -489,7 +543,7 @@ def _write_back(model) -> None:
 
 def _antecedent_bounds(pb, subs):
     """Elementwise bounds of θ for the trained antecedents (None if there are none): log σ ≥
-    log ``SIGMA_MIN``, centres within ±x_clip (unbounded if the model does not clip)."""
+    log ``SIGMA_MIN`` and ≤ log ``SIGMA_MAX``, centres within ±x_clip (unbounded if the model does not clip)."""
     if not any(pb.nant[j] for j in subs):
         return None, None
     lo = np.full(pb.n_par, -np.inf)
@@ -503,6 +557,7 @@ def _antecedent_bounds(pb, subs):
         if xc > 0:
             lo[a:a + h], hi[a:a + h] = -xc, xc
         lo[a + h:a + 2 * h] = np.log(SIGMA_MIN)
+        hi[a + h:a + 2 * h] = np.log(SIGMA_MAX)
     return lo, hi
 
 
