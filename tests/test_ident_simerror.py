@@ -70,11 +70,16 @@ def test_gradient_through_the_recursion_matches_finite_differences(records, monk
     u, y = records[0]
     pb = S._Problem(m, [(u, y, np.zeros((u.shape[0], 0)))], window, [0])
     assert not pb.pure[0] and pb.n_par > pb.nlin[0]
+    err, _ = _fd_errors(pb)
+    assert np.max(err) < 1e-5
+
+
+def _fd_errors(pb, h=1e-6):
+    """Per parameter, the largest deviation of the Jacobian column from central finite
+    differences of the simulated residuals (relative to the largest difference); and J."""
     th = pb.get()
-    r, J, _ = pb.run(True)
-    r, J = r[0], J[0]
-    h = 1e-6
-    worst = 0.0
+    J = pb.run(True)[1][0]
+    err = np.empty(pb.n_par)
     for i in range(pb.n_par):
         t = th.copy()
         t[i] += h
@@ -84,9 +89,9 @@ def test_gradient_through_the_recursion_matches_finite_differences(records, monk
         pb.set(t)
         rm = pb.run(False)[0][0]
         fd = (rp - rm) / (2 * h)
-        worst = max(worst, float(np.max(np.abs(fd - J[:, i])) / (np.max(np.abs(fd)) + 1e-9)))
+        err[i] = float(np.max(np.abs(fd - J[:, i])) / (np.max(np.abs(fd)) + 1e-9))
     pb.set(th)
-    assert worst < 1e-5
+    return err, J
 
 
 @pytest.mark.parametrize("window", [10, None])
@@ -98,26 +103,10 @@ def test_antecedent_gradient_through_the_recursion_matches_finite_differences(re
     pb = S._Problem(m, [(u, y, np.zeros((u.shape[0], 0)))], window, [0], antecedents=True)
     R, nh = m.models_[0].centers_.shape
     assert pb.nant[0] == 2 * R * nh and pb.n_par == pb.nlin[0] + pb.nw[0] + 2 * R * nh
-    th = pb.get()
-    np.testing.assert_allclose(np.exp(th[-R * nh:]), m.models_[0].sigmas_.ravel())
-    r, J, _ = pb.run(True)
-    r, J = r[0], J[0]
-    h = 1e-6
-    worst = {}
-    for i in range(pb.n_par):
-        t = th.copy()
-        t[i] += h
-        pb.set(t)
-        rp = pb.run(False)[0][0]
-        t[i] -= 2 * h
-        pb.set(t)
-        rm = pb.run(False)[0][0]
-        fd = (rp - rm) / (2 * h)
-        part = "lin" if i < pb.nlin[0] else "W" if i < pb.nlin[0] + pb.nw[0] else "c" if i < pb.n_par - R * nh else "logsigma"
-        err = float(np.max(np.abs(fd - J[:, i])) / (np.max(np.abs(fd)) + 1e-9))
-        worst[part] = max(worst.get(part, 0.0), err)
-    pb.set(th)
-    assert set(worst) == {"lin", "W", "c", "logsigma"}
+    np.testing.assert_allclose(np.exp(pb.get()[-R * nh:]), m.models_[0].sigmas_.ravel())
+    err, J = _fd_errors(pb)
+    a, b = pb.nlin[0], pb.nlin[0] + pb.nw[0]
+    worst = {"lin": err[:a].max(), "W": err[a:b].max(), "c": err[b:b + R * nh].max(), "logsigma": err[b + R * nh:].max()}
     assert max(worst.values()) < 1e-5, worst
     # the antecedents do move the prediction (the test is not of a flat HNFN)
     assert np.max(np.abs(J[:, pb.nlin[0] + pb.nw[0]:])) > 1e-6
