@@ -12,7 +12,8 @@ Protocol (fixed before the run, the same for every data set)
   residual, lags 1..4, residual candidates (fitted on one-step, SSPM-fed and free-run
   regressors) per output, each candidate also after simulation-error training (windows of 10,
   40, 160 samples, then the free run, with the stability guard, ``simerror.train_schedule``;
-  within a fixed compute budget, ``crossval.CV_TRAIN_BUDGET``), all
+  within a fixed compute budget, ``crossval.CV_TRAIN_BUDGET``; the two best with a residual
+  also after the antecedent stages, ``simerror.ANTECEDENT_STAGES``), all
   chosen by blocked cross-validation over the estimation record (``crossval.select_cv``: 4
   contiguous folds, free-run score on the held block from a common measured start of 4
   samples; admissible only if within 1 % of the CV-chosen ARX on every output in every fold;
