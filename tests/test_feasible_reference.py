@@ -112,3 +112,39 @@ def test_time_optimal_floor_of_a_step_with_a_rate_limit():
     assert f == pytest.approx(math.sqrt(A**3 / (3 * r * T)), rel=0.01)
     assert time_optimal_floor(cmd, dt, 2 * r, 1e6) < f
     assert time_optimal_floor(cmd, dt, r, 0.05) > f  # an acceleration limit only makes it worse
+
+
+@pytest.mark.parametrize("target_deg", [0.05, 3.0, 40.0])
+def test_limited_track_lands_on_a_constant_target_without_limit_cycling(target_deg):
+    """The comparison's limits (rate 0.08 rad/s, acceleration 0.5 rad/s^2, 0.1 s): the tracker reaches a
+    constant target within two samples of the time-optimal rest-to-rest move and stays on it at rest
+    (the continuous braking curve limit-cycled about it at 2.5 Hz, +-0.12 deg)."""
+    from hnfn_auv.guidance import limited_track
+
+    rate, accel, dt = 0.08, 0.5, 0.1
+    D = math.radians(target_deg)
+    t_opt = D / rate + rate / accel if D > rate**2 / accel else 2.0 * math.sqrt(D / accel)
+    x = v = 0.0
+    xs, vs = [], []
+    for _ in range(int(t_opt / dt) + 200):
+        x, v = limited_track(x, v, D - x, rate, accel, dt)
+        xs.append(x)
+        vs.append(v)
+    xs, vs = np.array(xs), np.array(vs)
+    assert np.max(np.abs(vs)) <= rate + 1e-12 and np.max(np.abs(np.diff(vs))) <= accel * dt + 1e-12
+    settled = int(np.flatnonzero(np.abs(xs - D) > 1e-9 * max(D, 1e-3))[-1]) + 1
+    assert settled * dt <= t_opt + 2 * dt + 1e-9
+    assert np.max(np.abs(vs[settled + 1:])) < 1e-12  # at rest (round-off)
+    assert np.max(xs) - D <= 0.2 * accel * dt**2  # overshoot below a fifth of one sample's acceleration step (rate clipping)
+
+
+def test_planned_pitch_is_steady_on_a_straight_descent():
+    """On a constant-slope leg far from the corners the planned pitch neither oscillates nor steps."""
+    path = zigzag_path(seed=0)
+    lim = FeasibleLimits(math.radians(4.6), 0.5, math.radians(2.5), 0.5)
+    dt = 0.1
+    plan = plan_reference(path, speed=0.8, limits=lim, dt=dt, n_steps=3000, lookahead=8.0, lookahead_depth=20.0,
+                          switch_distance=4.0)
+    d = np.abs(np.diff(plan.q))
+    # sample-to-sample changes of the planned pitch rate: at most a few samples per turn, never a sustained toggle
+    assert np.mean(d > 0.1 * lim.pitch_accel * dt) < 0.02

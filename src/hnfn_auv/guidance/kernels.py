@@ -73,16 +73,30 @@ def ref_filter_update(p, s, r, dt):
 def limited_track(x, v, target_err, rate, accel, dt):
     """One step of a rate- and acceleration-limited tracker of an angle.
 
-    ``target_err`` is the (wrapped) distance to the target. The rate aimed at is the fastest one
-    from which the tracker can still stop at the target, ``sign(e) min(rate, sqrt(2 accel |e|))``
-    (the braking curve of a time-optimal bang-bang manoeuvre), reached with |dv| <= accel dt.
+    ``target_err`` is the (wrapped) distance to the target. The acceleration is the discrete
+    time-optimal one of Han's tracking differentiator (``fhan``; J. Han, "From PID to active
+    disturbance rejection control", IEEE Trans. Ind. Electron. 56(3), 2009, eq. 24): bang-bang on the
+    braking curve of the sampled double integrator, linear within one sample of it, so the tracker
+    lands on a constant target in finite time and stays there. Then ``v <- clip(v + dt a, ±rate)``,
+    ``x <- x + dt v`` (the old rate, the integrator fhan is derived for), |a| <= accel.
+    [measured, docs/control.md: the continuous braking curve ``sqrt(2 accel |e|)`` with the
+    sample's acceleration limit limit-cycled about every constant target at 2.5 Hz, ±0.12 deg of
+    pitch at the comparison's limits (0.5 rad/s²), the whole of the compared controllers' nominal
+    pitch error floor]
     Returns the new (angle, rate).
     """
-    e = target_err
-    v_des = math.copysign(min(rate, math.sqrt(2.0 * accel * abs(e))), e)
-    dv = min(max(v_des - v, -accel * dt), accel * dt)
-    v_new = v + dv
-    return x + 0.5 * (v + v_new) * dt, v_new
+    h = dt
+    d = accel * h
+    d0 = h * d
+    y = -target_err + h * v
+    if abs(y) > d0:
+        a0 = math.sqrt(d * d + 8.0 * accel * abs(y))
+        g = v + 0.5 * (a0 - d) * math.copysign(1.0, y)
+    else:
+        g = v + y / h
+    u = -accel * math.copysign(1.0, g) if abs(g) > d else -accel * g / d
+    v_new = min(max(v + h * u, -rate), rate)
+    return x + h * v, v_new
 
 
 @njit(cache=True)
