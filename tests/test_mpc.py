@@ -86,11 +86,12 @@ def test_reference_preview_and_the_fallback():
 def test_tunable_vectors_round_trip():
     ctl = build_hnfn_mpc(unsw_model(), CTX)
     v = ctl.tunable_parameters()
-    assert v.shape == (8,) and MPC_BOUNDS.shape == (8, 2) and np.all((MPC_BOUNDS[:, 0] <= v) & (v <= MPC_BOUNDS[:, 1]))
-    step = np.r_[np.full(7, 0.5), -0.5]  # restart_gain is at most 1
+    assert v.shape == (9,) and MPC_BOUNDS.shape == (9, 2) and np.all((MPC_BOUNDS[:, 0] <= v) & (v <= MPC_BOUNDS[:, 1]))
+    step = np.r_[np.full(7, 0.5), -0.5, 0.5]  # restart_gain is at most 1
     other = ctl.with_parameters(v + step)
     np.testing.assert_allclose(other.tunable_parameters(), v + step)
     assert other.settings.q[1] == pytest.approx(ctl.settings.q[1] * 10**0.5)
+    assert ctl.with_parameters(MPC_BOUNDS[:, 0]).settings.q_cross == 0.0  # the box's lower end: the cross-track term off
     two = build_hnfn_2dof(unsw_model(), CTX)
     from hnfn_auv.control.model_based import TWO_DOF_BOUNDS
 
@@ -171,3 +172,68 @@ def test_domain_margin_widens_the_model_range_away_from_the_middle_only():
     x = wide.predictor.online.input_names.index("X")
     assert narrow.cmin[x] > 0 and wide.cmin[x] == narrow.cmin[x]  # no reverse thrust
     assert wide.cmax[x] > narrow.cmax[x]
+
+
+def _turn_reference(H, psi_now=0.1, cross=0.4):
+    """In a right turn at 0.06 rad/s, 0.4 m right of the plan, the planned heading 0.1 rad now."""
+    t = 0.1 * np.arange(1, H + 1)
+    pv = ReferencePreview(0.1, np.zeros(H), psi_now + 0.06 * t, np.full(H, 0.8), 0.0, psi_now)
+    return Reference(0.0, psi_now - math.atan(cross / 8.0), 0.0, 0.0, 0.8, 0.06, 0.0, cross, 0.0, pv)
+
+
+def test_cross_track_prediction_and_its_sensitivity_match_the_rollout():
+    """The lateral offset ȳ is the trapezoid of u sin Δ + v cos Δ along the model's rollout from the
+    guidance's offset; its input sensitivity Gy matches a finite difference of that rollout (the
+    first sample's impulse, where the responses are exact)."""
+    from hnfn_auv.control.model_based import integrate_loops
+
+    ctl = build_hnfn_mpc(unsw_model(), CTX, {"q_cross": 1.0})
+    y = np.zeros(12)
+    y[[5, 6, 7, 11]] = [0.12, 0.8, 0.03, 0.05]  # heading, surge, sway (the slip of a turn), yaw rate
+    m = Measurement(0.0, y, np.ones(12, dtype=bool))
+    ref = _turn_reference(ctl.H)
+    ctl.predictor.observe(m)
+    lin = ctl.linearise(m, ref)
+    assert "Gy" in lin and lin["Gy"].shape == (ctl.H, 3 * ctl.H)
+    np.testing.assert_allclose(lin["z_ref"][:, 2], ref.preview.psi_d)  # the planned heading, not the corrected one
+    z0, w0, C = ctl._loops_now(m, ref)
+
+    def offset(tau):
+        nu, _ = ctl.predictor.rollout(tau)
+        psi = integrate_loops(z0, w0, nu @ C.T, lin["w_ref"][:, 0], ctl.dt)[:, 2]
+        d = psi - lin["z_ref"][:, 2]
+        rate = nu[:, 0] * np.sin(d) + nu[:, 1] * np.cos(d)
+        d0 = 0.12 - 0.1
+        rate0 = 0.8 * math.sin(d0) + 0.03 * math.cos(d0)
+        return 0.4 + np.cumsum(0.05 * (np.r_[rate0, rate[:-1]] + rate))
+
+    tb = lin["tau_bar"]
+    np.testing.assert_allclose(lin["y_bar"], offset(tb), rtol=1e-9, atol=1e-12)
+    for i in range(3):
+        h = 0.02 * ctl.urange[i]
+        tp = tb.copy()
+        tp[0, i] += h
+        fd = (offset(tp) - lin["y_bar"]) / h
+        np.testing.assert_allclose(lin["Gy"][:, i * ctl.H], fd, rtol=0.05, atol=0.02 * np.abs(fd).max() + 1e-12)
+    assert np.abs(lin["Gy"][:, 2 * ctl.H]).max() > 0  # the yaw moment moves the offset
+    # off without the plan's heading (a LOS reference) or with q_cross = 0
+    assert "Gy" not in ctl.linearise(m, Reference(0.0, 0.1, 0.0, 0.0, 0.8))
+    off = build_hnfn_mpc(unsw_model(), CTX, {"q_cross": 0.0})
+    off.predictor.observe(m)
+    assert "Gy" not in off.linearise(m, ref)
+
+
+def test_cross_track_term_steers_back_to_the_plan():
+    """0.4 m right of the plan on a straight leg (heading on the plan): the QP's first yaw move turns
+    left (towards the plan) with the cross-track term, and not without it."""
+    H = 20
+    pv = ReferencePreview(0.1, np.zeros(H), np.zeros(H), np.full(H, 0.8), 0.0, 0.0)
+    ref = Reference(0.0, 0.0, 0.0, 0.0, 0.8, 0.0, 0.0, 0.4, 0.0, pv)  # psi_d without a correction
+    y = np.zeros(12)
+    y[6] = 0.8
+    m = Measurement(0.0, y, np.ones(12, dtype=bool))
+    n_yaw = []
+    for qc in (0.0, 10.0):
+        ctl = build_hnfn_mpc(unsw_model(), CTX, {"q_cross": qc})
+        n_yaw.append(ctl.step(m, ref, 0.1)[2])
+    assert n_yaw[1] < n_yaw[0] - 0.05

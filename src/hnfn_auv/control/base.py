@@ -125,6 +125,9 @@ class ReferencePreview:
     theta_d: np.ndarray
     psi_d: np.ndarray
     speed_d: np.ndarray | None = None
+    #: the planned pitch and heading now (at t), without the guidance's LOS corrections (NaN: unknown)
+    theta_now: float = math.nan
+    psi_now: float = math.nan
 
     def __post_init__(self) -> None:
         n = np.shape(self.theta_d)

@@ -37,6 +37,7 @@ Controller files (``type = "hnfn_mpc"``)::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, ClassVar, Mapping, Sequence
 
@@ -45,7 +46,7 @@ import scipy.sparse as sp
 from numba import njit
 from pydantic import Field, model_validator
 
-from hnfn_auv.control.base import ControllerContext, Measurement, Reference, register_controller_type
+from hnfn_auv.control.base import MEAS_INDEX, ControllerContext, Measurement, Reference, register_controller_type, wrap_pi
 from hnfn_auv.control.model_based import (
     ModelBasedSettings,
     _build,
@@ -74,12 +75,16 @@ class MPCSettings(ModelBasedSettings):
     qr: tuple[float, float, float] = Field((0.1, 0.1, 0.1), description="surge, pitch, yaw rate weights (per 0.1 m/s, deg/s, deg/s)")
     r_du: float = Field(1.0, gt=0, description="input-move weight (moves normalised by the input ranges)")
     r_u: float = Field(1e-4, ge=0, description="input weight about the middle of the range (normalised)")
+    q_cross: float = Field(1.0, ge=0, description="cross-track weight (per m²); > 0: the MPC predicts its lateral offset from "
+                           "the planned path (sway v and heading through the kinematics) and steers to the planned heading "
+                           "(the preview's, without the guidance's LOS correction) instead of the corrected one; 0: off")
     domain_margin: float = Field(0.05, ge=0, le=1, description="the model's input range widened by this fraction of the input's "
                                  "actuator range, away from the range's middle only (with stay_in_model_domain)")
     eps: float = Field(1e-4, gt=0, description="OSQP eps_abs = eps_rel")
     max_iter: int = Field(200, ge=10, description="OSQP iteration cap (bounds the time of one sample)")
 
-    TUNABLE: ClassVar[tuple[str, ...]] = ("q.surge", "q.pitch", "q.yaw", "qr.surge", "qr.pitch", "qr.yaw", "r_du", "restart_gain")
+    TUNABLE: ClassVar[tuple[str, ...]] = ("q.surge", "q.pitch", "q.yaw", "qr.surge", "qr.pitch", "qr.yaw", "r_du", "restart_gain",
+                                          "q_cross")
 
     @model_validator(mode="after")
     def _blocks(self):
@@ -88,19 +93,24 @@ class MPCSettings(ModelBasedSettings):
         return self
 
     def tunable_vector(self) -> np.ndarray:
-        return np.log10(np.array([*self.q, *self.qr, self.r_du, self.restart_gain]))
+        """log10 of the tunable values; q_cross as log10(q_cross + Q_CROSS_OFF) (its box's lower end is off)."""
+        return np.log10(np.array([*self.q, *self.qr, self.r_du, self.restart_gain, self.q_cross + Q_CROSS_OFF]))
 
     def with_vector(self, v: Sequence[float]) -> "MPCSettings":
         x = 10.0 ** np.asarray(v, dtype=float)
-        if x.shape != (8,):
-            raise ValueError(f"hnfn_mpc: expected 8 tunable values {self.TUNABLE}, got {x.shape}")
+        if x.shape != (len(self.TUNABLE),):
+            raise ValueError(f"hnfn_mpc: expected {len(self.TUNABLE)} tunable values {self.TUNABLE}, got {x.shape}")
         return self.model_copy(update={"q": tuple(map(float, x[:3])), "qr": tuple(map(float, x[3:6])), "r_du": float(x[6]),
-                                       "restart_gain": float(min(x[7], 1.0))})
+                                       "restart_gain": float(min(x[7], 1.0)), "q_cross": float(max(x[8] - Q_CROSS_OFF, 0.0))})
+
+
+#: q_cross is tuned in log10(q_cross + Q_CROSS_OFF): the box's lower end (Q_CROSS_OFF) is q_cross = 0, off
+Q_CROSS_OFF = 1e-3
 
 
 #: log10 search box of the tunable vector (same order as MPCSettings.TUNABLE)
 MPC_BOUNDS = np.log10(np.array([[1e-3, 10.0], [1e-2, 100.0], [1e-2, 100.0], [1e-4, 10.0], [1e-4, 10.0], [1e-4, 10.0], [1e-3, 100.0],
-                                 [0.1, 1.0]]))
+                                 [0.1, 1.0], [Q_CROSS_OFF, 10.0]]))
 
 
 @njit(cache=True)
@@ -161,6 +171,13 @@ class HNFNMPC(_ModelBased):
         self._Rdu = np.repeat(s.r_du / self.urange**2, H)
         self._Ru = np.repeat(s.r_u / self.urange**2, H)
         self._mid = np.repeat(0.5 * (self.umin + self.umax), H)
+        self._qy = float(s.q_cross)
+        self._Qy = np.full(H, self._qy)  # per m² (scale 1 m)
+        jj, mm = np.meshgrid(np.arange(H), np.arange(H), indexing="ij")
+        self._lag = np.where(jj >= mm, jj - mm, 0)  # Toeplitz index of a response (row j: sample k+1+j)
+        self._causal = jj >= mm
+        # trapezoid of the lateral rate over samples 1..j (the rate now is fixed): dt (Σ_{l<j} + ½ at l = j)
+        self._trap = self.dt * (np.tril(np.ones((H, H)), -1) + 0.5 * np.eye(H))
         D = np.eye(n)
         for i in range(3):
             for j in range(1, H):
@@ -246,6 +263,10 @@ class HNFNMPC(_ModelBased):
         H = self.H
         tau_bar = np.vstack([self._plan[1:], self._plan[-1:]])
         z0, w0, C = self._loops_now(measurement, reference)
+        cross = self._qy > 0.0 and reference.preview is not None and math.isfinite(reference.preview.psi_now) \
+            and math.isfinite(reference.cross_track_error)
+        if cross:  # the MPC steers to the planned heading and predicts the offset itself (see cross_track)
+            reference = dataclasses.replace(reference, psi_d=reference.preview.psi_now)
         zr, wr = reference_horizon(reference, z0[2], H, self.dt)
         d = self.estimation.disturbance()  # offset-free: the model is fed plan + disturbance estimate
         tau_in = tau_bar + d if d.size else tau_bar
@@ -257,8 +278,35 @@ class HNFNMPC(_ModelBased):
         Gam = np.empty((3 * H, 3 * H))
         Gw = np.empty((3 * H, 3 * H))
         prediction_matrices(G, C, self.dt, Gam, Gw)
-        return {"tau_bar": tau_bar, "nu_bar": nu_bar, "G": G, "z_bar": z_bar, "w_bar": W_bar, "z_ref": zr, "w_ref": wr,
-                "Gam": Gam, "Gw": Gw}
+        lin = {"tau_bar": tau_bar, "nu_bar": nu_bar, "G": G, "z_bar": z_bar, "w_bar": W_bar, "z_ref": zr, "w_ref": wr,
+               "Gam": Gam, "Gw": Gw}
+        if cross:
+            y = np.asarray(measurement.y, dtype=float)
+            lin.update(self.cross_track(float(reference.cross_track_error), float(y[MEAS_INDEX["u"]]), float(y[MEAS_INDEX["v"]]),
+                                        wrap_pi(z0[2] - float(reference.psi_d)), nu_bar, z_bar[:, 2], zr[:, 2], G, Gam, Gw))
+        return lin
+
+    def cross_track(self, y0: float, u0: float, v0: float, d_now: float, nu_bar: np.ndarray, psi_bar: np.ndarray,
+                    psi_plan: np.ndarray, G: np.ndarray, Gam: np.ndarray, Gw: np.ndarray) -> dict[str, np.ndarray]:
+        """The predicted lateral offset from the planned path, y(k+1..k+H), and its input sensitivity.
+
+        ẏ = u sin(ψ − ψ_p) + v cos(ψ − ψ_p) (> 0: to the right of the planned heading ψ_p; u, v the
+        predicted surge and sway, the sideslip the vehicle makes in a turn), integrated by the trapezoid
+        from the guidance's offset y0 now (u0, v0, d_now = ψ − ψ_p: now); linearised about the nominal prediction: δẏ = a δψ + b δv + c δu
+        with a = u cos Δ − v sin Δ, b = cos Δ, c = sin Δ, δψ and δu the rows of Γ, Γ_w, δv the Toeplitz
+        of the sway response. Returns ``y_bar`` (H,) and ``Gy`` (H, 3H)."""
+        H = self.H
+        d = psi_bar - psi_plan
+        u, v = nu_bar[:, 0], nu_bar[:, 1]
+        cd, sd = np.cos(d), np.sin(d)
+        rate = u * sd + v * cd
+        rate0 = u0 * math.sin(d_now) + v0 * math.cos(d_now)
+        y_bar = y0 + np.cumsum(0.5 * self.dt * (np.concatenate(([rate0], rate[:-1])) + rate))
+        Tv = np.where(self._causal[None, :, :], G[self._lag, 1, :].transpose(2, 0, 1), 0.0)  # (nu, H, H)
+        Tv = np.concatenate(list(Tv), axis=1)  # (H, 3H), input-major columns
+        a = u * cd - v * sd
+        ds = a[:, None] * Gam[2 * H:3 * H] + cd[:, None] * Tv + sd[:, None] * Gw[0:H]
+        return {"y_bar": y_bar, "Gy": self._trap @ ds}
 
     def qp(self, lin: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """P, q of this sample's QP in the decision variables x (one value per input and block,
@@ -268,7 +316,11 @@ class HNFNMPC(_ModelBased):
         ew = (lin["w_ref"] - lin["w_bar"]).T.ravel() + lin["Gw"] @ tb
         d0 = np.zeros(3 * self.H)
         d0[:: self.H] = self._last
-        P, q = condensed_qp(lin["Gam"], lin["Gw"], ez, ew, self._Qz, self._Qw, self._D, d0, self._Rdu, self._Ru, self._mid)
+        Gam, Qz = lin["Gam"], self._Qz
+        if "Gy" in lin:  # the lateral offset as a fourth predicted output, target 0
+            ez = np.concatenate([ez, -lin["y_bar"] + lin["Gy"] @ tb])
+            Gam, Qz = np.vstack([Gam, lin["Gy"]]), np.concatenate([Qz, self._Qy])
+        P, q = condensed_qp(Gam, lin["Gw"], ez, ew, Qz, self._Qw, self._D, d0, self._Rdu, self._Ru, self._mid)
         if self.settings.blocks is None:
             return P, q
         E = self._E

@@ -121,7 +121,8 @@ def reference_from_guidance(t: float, g, guidance=None, n_preview: int = 0, dt: 
     ref = Reference(t, g.psi_d, g.theta_d, g.along_track_error, g.speed_d, g.r_d, g.q_d, g.cross_track_error, g.depth_error)
     if n_preview:
         p = guidance.preview(t, n_preview)
-        ref.preview = ReferencePreview(dt, p["theta"], p["psi"], p["speed"])
+        ref.preview = ReferencePreview(dt, p["theta"], p["psi"], p["speed"], float(getattr(g, "theta_ref", math.nan)),
+                                       float(getattr(g, "psi_ref", math.nan)))
     return ref
 
 
