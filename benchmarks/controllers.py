@@ -204,11 +204,14 @@ def main() -> None:
 
     def preview(k):
         idx = np.minimum(np.arange(k + 1, k + 1 + P), N - 1)
-        return ReferencePreview(dt, c["theta_d"][idx].astype(float), c["psi_d"][idx].astype(float), c["speed_d"][idx].astype(float))
+        # the recorded command stands for the plan (planned angles now: the MPC's cross-track term runs)
+        return ReferencePreview(dt, c["theta_d"][idx].astype(float), c["psi_d"][idx].astype(float), c["speed_d"][idx].astype(float),
+                                float(c["theta_d"][k]), float(c["psi_d"][k]))
 
     meas = [Measurement(float(c["t"][k]), Y[k].copy(), F[k].copy()) for k in range(n)]
     refs = [Reference(float(c["t"][k]), float(c["psi_d"][k]), float(c["theta_d"][k]), float(c["nav_along_track_error"][k]),
-                      float(c["speed_d"][k]), preview=preview(k)) for k in range(n)]
+                      float(c["speed_d"][k]), cross_track_error=float(np.nan_to_num(c["nav_cross_track_error"][k])),
+                      preview=preview(k)) for k in range(n)]
 
     t0 = time.perf_counter()
     tmp = tempfile.TemporaryDirectory()
@@ -218,6 +221,8 @@ def main() -> None:
     systems = {
         "hnfn_mpc": build_hnfn_mpc(ident, ctx, mpc_settings),
         "hnfn_2dof": build_hnfn_2dof(ident, ctx),
+        # the MPC without its cross-track prediction (q_cross = 0)
+        "mpc_nocross": build_hnfn_mpc(ident, ctx, {**mpc_settings, "q_cross": 0.0}),
         # the same without the state estimate and adaptation guard (control/estimation.py)
         "mpc_raw": build_hnfn_mpc(ident, ctx, {**mpc_settings, "estimator": {"enabled": False, "guard_adaptation": False}}),
         "2dof_raw": build_hnfn_2dof(ident, ctx, {"estimator": {"enabled": False, "guard_adaptation": False}}),

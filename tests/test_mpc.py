@@ -87,7 +87,7 @@ def test_tunable_vectors_round_trip():
     ctl = build_hnfn_mpc(unsw_model(), CTX)
     v = ctl.tunable_parameters()
     assert v.shape == (9,) and MPC_BOUNDS.shape == (9, 2) and np.all((MPC_BOUNDS[:, 0] <= v) & (v <= MPC_BOUNDS[:, 1]))
-    step = np.r_[np.full(7, 0.5), -0.5, 0.5]  # restart_gain is at most 1
+    step = np.r_[np.full(8, 0.5), -0.5]  # restart_gain is at most 1
     other = ctl.with_parameters(v + step)
     np.testing.assert_allclose(other.tunable_parameters(), v + step)
     assert other.settings.q[1] == pytest.approx(ctl.settings.q[1] * 10**0.5)

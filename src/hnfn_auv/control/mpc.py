@@ -83,8 +83,8 @@ class MPCSettings(ModelBasedSettings):
     eps: float = Field(1e-4, gt=0, description="OSQP eps_abs = eps_rel")
     max_iter: int = Field(200, ge=10, description="OSQP iteration cap (bounds the time of one sample)")
 
-    TUNABLE: ClassVar[tuple[str, ...]] = ("q.surge", "q.pitch", "q.yaw", "qr.surge", "qr.pitch", "qr.yaw", "r_du", "restart_gain",
-                                          "q_cross")
+    TUNABLE: ClassVar[tuple[str, ...]] = ("q.surge", "q.pitch", "q.yaw", "qr.surge", "qr.pitch", "qr.yaw", "r_du", "q_cross",
+                                          "restart_gain")
 
     @model_validator(mode="after")
     def _blocks(self):
@@ -94,14 +94,14 @@ class MPCSettings(ModelBasedSettings):
 
     def tunable_vector(self) -> np.ndarray:
         """log10 of the tunable values; q_cross as log10(q_cross + Q_CROSS_OFF) (its box's lower end is off)."""
-        return np.log10(np.array([*self.q, *self.qr, self.r_du, self.restart_gain, self.q_cross + Q_CROSS_OFF]))
+        return np.log10(np.array([*self.q, *self.qr, self.r_du, self.q_cross + Q_CROSS_OFF, self.restart_gain]))
 
     def with_vector(self, v: Sequence[float]) -> "MPCSettings":
         x = 10.0 ** np.asarray(v, dtype=float)
         if x.shape != (len(self.TUNABLE),):
             raise ValueError(f"hnfn_mpc: expected {len(self.TUNABLE)} tunable values {self.TUNABLE}, got {x.shape}")
         return self.model_copy(update={"q": tuple(map(float, x[:3])), "qr": tuple(map(float, x[3:6])), "r_du": float(x[6]),
-                                       "restart_gain": float(min(x[7], 1.0)), "q_cross": float(max(x[8] - Q_CROSS_OFF, 0.0))})
+                                       "q_cross": float(max(x[7] - Q_CROSS_OFF, 0.0)), "restart_gain": float(min(x[8], 1.0))})
 
 
 #: q_cross is tuned in log10(q_cross + Q_CROSS_OFF): the box's lower end (Q_CROSS_OFF) is q_cross = 0, off
@@ -110,7 +110,7 @@ Q_CROSS_OFF = 1e-3
 
 #: log10 search box of the tunable vector (same order as MPCSettings.TUNABLE)
 MPC_BOUNDS = np.log10(np.array([[1e-3, 10.0], [1e-2, 100.0], [1e-2, 100.0], [1e-4, 10.0], [1e-4, 10.0], [1e-4, 10.0], [1e-3, 100.0],
-                                 [0.1, 1.0], [Q_CROSS_OFF, 10.0]]))
+                                 [Q_CROSS_OFF, 10.0], [0.1, 1.0]]))
 
 
 @njit(cache=True)
