@@ -18,6 +18,9 @@ Every sample k:
                   + r_du Σ_j Σ_i ((τ_i(j) − τ_i(j−1))/range_i)² + r_u Σ ((τ_i − mid_i)/range_i)²
        s.t.  τ_min ≤ τ ≤ τ_max                                  (hard input limits)
 
+   plus, with ``q_cross`` > 0 and the plan's heading in the preview, q_cross Σ_j y(k+j)² for the
+   predicted lateral offset y from the planned path (:meth:`HNFNMPC.cross_track`: sway and heading
+   through the kinematics; the yaw loop then steers to the planned heading, not the LOS-corrected one),
    with s = (1 m, 1°, 1°), sr = (0.1 m/s, 1°/s, 1°/s), τ(−1) the last command and the
    references from the preview of the known path (``Reference.preview``; a constant reference
    without it). OSQP is set up once (fixed sparsity: dense upper triangle of P, A = I) and
@@ -33,6 +36,7 @@ Controller files (``type = "hnfn_mpc"``)::
     q = [1.0, 1.0, 1.0]        # surge, pitch, yaw output weights
     qr = [0.1, 0.1, 0.1]       # rate weights
     r_du = 1.0
+    q_cross = 1.0              # cross-track weight (per m²); 0: follow the guidance's corrected heading
 """
 
 from __future__ import annotations
