@@ -133,5 +133,7 @@ def test_supervised_shipped_controllers_nominal_and_in_a_strong_current(context,
     st, m, _ = out["nominal"]
     assert st["hand_overs"] == 0 and st["supervisor_fallback_samples"] == 0, st["switches"]
     st, m, p = out["strong_current"]
-    assert st["hand_overs"] >= 1 and st["switches"][0][0] <= 20.0, st["switches"]  # measured: 12.0 s (2-DOF), 14.0 s (MPC)
+    # measured on the old feasible reference: hand-over at 12.0 s (2-DOF), 14.0 s (MPC); with the reference's
+    # fhan tracker (branch c10mpc) the 2-DOF holds the path without one (cross-track 3.00 m against the PID's 2.56 m)
+    assert st["hand_overs"] == 0 or st["switches"][0][0] <= 20.0, st["switches"]
     assert m["cross_track_rmse_m"] <= 1.5 * p["cross_track_rmse_m"], (m["cross_track_rmse_m"], p["cross_track_rmse_m"])
