@@ -44,6 +44,21 @@ Protocol (fixed before the run, the same for every data set)
 * Score: free-run RMSE on the validation record(s); every model starts from the same measured first
   k0 = max(4, its lags) samples and is scored from sample k0 on.
 * Speed: ``hnfn-auv identify`` on a synthetic 10 000-sample, 4-input, 3-output log (CLI wall time).
+
+Blind multi-record check (``--only kvlcc2-blind``; protocol fixed 2026-12-16 before its first run)
+--------------------------------------------------------------------------------------------------
+Logs of a basin no one here tuned on: KVLCC2 free-running model tests of SIMMAN 2008.
+* Estimation (multi-experiment, three records, never joined): the HSVA zig-zags 10/10 and 20/10 and
+  the 35/5 zig-zag (model scale, rudder delta (deg) -> u, v (m/s), r (deg/s), the yaw rate being
+  the file's 7th column), each on the 0.5 s grid of ``load_log``; each record split 75/25 % into
+  set 1 / set 2 (``identify --validation-data``).
+* Validation: the MARIN zig-zag 10/10 and 35 deg turning circle, another basin and another model,
+  given in full-scale values: brought to model scale by Froude scaling with the files' scale
+  factor 45.7 (time / sqrt(45.7), u, v / sqrt(45.7), r (deg/s) x sqrt(45.7), delta unchanged),
+  body velocities from the earth-frame dx0, dy0 rotated by psi, time = row index x 0.1353 s
+  (the file prints time with 3 digits), then the same ``load_log`` onto the 0.5 s grid.
+* Everything else as above (``identify_log`` default, ARX with the CV-chosen orders, SysIdentPy);
+  the validation records are scored only. Run once with main's code, once with the branch's.
 """
 
 from __future__ import annotations
@@ -198,6 +213,38 @@ def bench_log(name, log, say, validation=None):
             "excursions_free_run": res.metrics["diagnostics"]["excursions"]["free_run"], "total_s": total}
 
 
+KVLCC2_SCALE = 45.7  # the SIMMAN 2008 KVLCC2 models' scale factor (ship_data_kvlcc2_model.yml)
+MARIN_DT = 0.1353    # s, full scale: the MARIN files' sample time (their time column has 3 digits)
+
+
+def bench_kvlcc2_blind(D: Path, say):
+    """The blind multi-record check (module docstring): HSVA records -> MARIN records."""
+    import pandas as pd
+
+    from hnfn_auv.ident.logs import load_log
+
+    kv = D / "kvlcc2_simman2008_free_running"
+    names = "time,x0,y0,psi,u,v,r,p,delta,rev,thrust,torque".split(",")
+    units = {"u": "m/s", "v": "m/s", "r": "deg/s"}
+    est = [load_log(kv / "hsva" / f"HSVA_CPMC_KVLCC2_Z_{z}.dat", "delta", "u,v,r", time="time", sep="whitespace", skip_rows=4,
+                    names=names, dt=0.5, units=units) for z in ("10_10_P", "20_10_P", "35_05")]
+    s = float(np.sqrt(KVLCC2_SCALE))
+    val = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rec in ("zz_10", "tc_35"):
+            a = np.loadtxt(kv / "marin" / f"MARIN_FREE_KVLCC2_{rec}_m.dat", skiprows=3)
+            psi = np.radians(a[:, 4])
+            u = a[:, 5] * np.cos(psi) + a[:, 6] * np.sin(psi)
+            v = -a[:, 5] * np.sin(psi) + a[:, 6] * np.cos(psi)
+            csv = Path(tmp) / f"marin_{rec}.csv"
+            pd.DataFrame({"time": np.arange(len(a)) * MARIN_DT / s, "u": u / s, "v": v / s, "r": a[:, 8] * s,
+                          "delta": a[:, 9]}).to_csv(csv, index=False)
+            val.append(load_log(csv, "delta", "u,v,r", time="time", dt=0.5, units=units))
+    out = bench_log("KVLCC2 blind (HSVA -> MARIN)", est, say, validation=val)
+    out["records"] = {"estimation": [lg.source for lg in est], "validation": ["MARIN zz_10 (model scale)", "MARIN tc_35 (model scale)"]}
+    return out
+
+
 def _logdata(name, U, Y, dt, inputs, outputs, t0=0.0):
     from hnfn_auv.ident.logs import LogData
 
@@ -339,7 +386,7 @@ def main(argv=None):
                     help="folder with the public data sets (default: $HNFN_AUV_DATA)")
     ap.add_argument("--skip-paper", action="store_true", help="do not time the whole identify_paper() run")
     ap.add_argument("--skip-speed", action="store_true", help="skip the speed measurements")
-    ap.add_argument("--only", help="comma-separated subset of: auv,glider,kvlcc2,tanks,silverbox,np1,np2,np3,np4")
+    ap.add_argument("--only", help="comma-separated subset of: auv,glider,kvlcc2,kvlcc2-blind,tanks,silverbox,np1,np2,np3,np4")
     ap.add_argument("--json", type=Path, help="write the raw numbers here")
     ap.add_argument("--baseline-src", type=Path, help="also time the speed part with the package in this source tree "
                     "(e.g. an export of main: git archive main | tar -x -C DIR), in the same run")
@@ -379,6 +426,8 @@ def main(argv=None):
         kv = load_log(D / "kvlcc2_simman2008_free_running/hsva/HSVA_CPMC_KVLCC2_Z_20_10_P.dat", "delta", "u,v,r", time="time",
                       sep="whitespace", skip_rows=4, names=names, dt=0.5, units={"u": "m/s", "v": "m/s", "r": "deg/s"})
         results["kvlcc2"] = bench_log("KVLCC2", kv, say)
+    if want("kvlcc2-blind"):
+        results["kvlcc2_blind"] = bench_kvlcc2_blind(D, say)
     if want("tanks"):
         c = acc.tanks_case()
         results["tanks"] = bench_log("Cascaded Tanks", _logdata("tanks_estimation", c["u1"], c["y1"], 4.0, ["u"], ["y"]), say,
@@ -419,7 +468,7 @@ def main(argv=None):
 
         write_json(args.json, results)
     print(f"Run {results['date']}, {results['machine']}.\n")
-    for key in [k for k in ("auv", "glider", "kvlcc2", "tanks", "silverbox", "np1", "np2", "np3", "np4") if k in results]:
+    for key in [k for k in ("auv", "glider", "kvlcc2", "kvlcc2_blind", "tanks", "silverbox", "np1", "np2", "np3", "np4") if k in results]:
         print(f"**{key}** ({results[key]['units']}), validation, free-run RMSE\n")
         print(_md_table(results[key]) + "\n")
         for w in results[key].get("warnings", []):
