@@ -199,6 +199,10 @@ def bench_log(name, log, say, validation=None):
         "ARX (set-2 orders)": {"rmse": rmse_cols(Yv, free(lambda p: arx2.simulate(p.Y, p.U, "free_run", n_initial=k0)), names),
                                "fit_s": None, "orders": [arx2.na, arx2.nb]},
     }
+    if len(PV) > 1:  # several validation records: each one's free run as well
+        for key, f in (("HNFN", lambda p: res.model.predict(p.U, p.Y, None, "free_run", n_initial=k0)),
+                       ("ARX", lambda p: res.arx.simulate(p.Y, p.U, "free_run", n_initial=k0))):
+            out[key]["rmse_per_record"] = {p.source: rmse_cols(p.Y[k0:], f(p)[k0:], names) for p in PV}
     say(f"{name}: SysIdentPy NARX")
     est = res.sets["set1"] + res.sets["set2"]
     preds, info = [], {}

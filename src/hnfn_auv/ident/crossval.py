@@ -127,20 +127,63 @@ class _Lag:
 
 
 def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, progress=None, folds: int = CV_FOLDS,
-              refit: bool | None = None):
+              refit: bool | None = None, products: Callable | None = None):
     """Choose the structure of the backbone family by blocked cross-validation (module docstring).
 
     ``factory(n)`` makes an unfitted backbone-family identifier of lag n; ``U1, Y1, U2, Y2`` are
     lists of records, ``U1[r]``/``U2[r]`` the contiguous set-1 / set-2 parts of record r.
+    ``products(n)``: an unfitted identifier of lag n whose sub-models also carry the candidate
+    product regressors (``frols.product_pool``): then the product backbones chosen by forward
+    selection compete too (module docstring, "Product backbones").
     Returns ``(model, tried)``: the chosen structure fitted on the estimation records (``refit``,
     default ``CV_REFIT``; else on set 1, the last fold) and the CV record of every candidate."""
     from hnfn_auv.hnfn.model import _one_blas_thread
 
     with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
-        return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit)
+        return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products)
 
 
-def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
+PRODUCT_KEY = "products"  # the key (n, PRODUCT_KEY) of the product-backbone family of lag n
+FROLS_MAX_TERMS = 3       # product terms per sub-model: the first 1..3 of forward selection compete [choice: the pool has 2-9 terms; speed]
+
+
+def _lag(key) -> int:
+    """The lag n of a candidate key: n itself, or (n, PRODUCT_KEY)."""
+    return int(key[0]) if isinstance(key, tuple) else int(key)
+
+
+def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
+    """The backbone options of a fitted product-family model ``m`` on ``recs``: per sub-model
+    [(zero HNFN, the linear backbone = ARX)] + [(zero HNFN, linear + the first t product terms of
+    forward selection (``frols.forward_select``, the linear regressors and intercept forced in),
+    refitted by least squares) for t = 1..``FROLS_MAX_TERMS``], and the terms in the order taken."""
+    from hnfn_auv.ident.arx import lstsq_scaled
+    from hnfn_auv.ident.frols import forward_select
+
+    options, terms = [], []
+    for j, sm in enumerate(m.submodels):
+        X, y = m._pairs(j, recs)
+        prod = m._product_mask(j)
+        lin = np.flatnonzero(~prod)
+        pidx = np.flatnonzero(prod)
+        one = np.ones((X.shape[0], 1))
+        order, _ = forward_select(np.column_stack([X[:, lin], one]), X[:, pidx], y, FROLS_MAX_TERMS)
+        opts = [(m.models_[j], m.lin_[j].copy())]
+        for t in range(1, len(order) + 1):
+            cols = np.concatenate([lin, pidx[order[:t]]])
+            th = lstsq_scaled(np.column_stack([X[:, cols], one]), y[:, None])[:, 0]
+            v = np.zeros(X.shape[1] + 1)
+            v[0] = th[-1]
+            v[1:][cols] = th[:-1]
+            opts.append((m.models_[j], v))
+        options.append(opts)
+        terms.append([sm.regressors[i] for i in pidx[order]])
+    m.candidate_labels_ = ["none"] + [f"products:{t}" for t in range(1, FROLS_MAX_TERMS + 1)]
+    m.product_terms_ = terms
+    return options, terms
+
+
+def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=None):
     from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
@@ -175,15 +218,36 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         lg = _Lag(key, models, options)
         lg.n_opt = [min(len(o[j]) for o in options) for j in range(len(models[0].submodels))]
         fitted[key] = lg
+        if products is None:
+            continue
+        # the product family of lag n: the same backbone plus forward-selected product terms
+        say(f"lag {key}: backbones with forward-selected product terms in {K} folds")
+        models, options = [], []
+        try:
+            for f in fl:
+                m = products(key)
+                tr = pieces(m, f["train"])
+                m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], None)
+                models.append(m)
+                options.append(product_options(m, tr)[0])
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        lg = _Lag((key, PRODUCT_KEY), models, options)
+        lg.n_opt = [min(len(o[j]) for o in options) for j in range(len(models[0].submodels))]
+        fitted[(key, PRODUCT_KEY)] = lg
     if not fitted:
         raise ValueError("blocked cross-validation: no lag could be fitted in every fold")
     # the common start of every held block: the first `start` samples measured, scored after them
-    start = max(int(k) for k in fitted)
+    start = max(_lag(k) for k in fitted)
     held = {key: [pieces(lg.models[i], f["held"]) for i, f in enumerate(fl)] for key, lg in fitted.items()}
 
     def apply(m, opts, combo):
         for j, i in enumerate(combo):
-            m.models_[j] = opts[j][i]
+            o = opts[j][i]
+            if isinstance(o, tuple):  # a product-family option: (residual HNFN, backbone)
+                m.models_[j], m.lin_[j] = o[0], o[1].copy()
+            else:
+                m.models_[j] = o
         m._pack()
 
     def evaluate(key, combo, trained=False):
@@ -220,8 +284,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     # same CV score and the 1-SE rule toward the lower order (orders are nested)
     n_sub = len(next(iter(fitted.values())).models[0].submodels)
     zero = (0,) * n_sub
-    arx_rows = {k: summary(add(k, zero)) for k in fitted}
-    arx_ok = [k for k in fitted if np.all(np.isfinite(pool[(k, zero, False)]))]
+    plain = [k for k in fitted if not isinstance(k, tuple)]
+    arx_rows = {k: summary(add(k, zero)) for k in plain}
+    arx_ok = [k for k in plain if np.all(np.isfinite(pool[(k, zero, False)]))]
     if not arx_ok:
         raise ValueError("blocked cross-validation: no ARX order gave a finite free run on every held block")
     ref_key = min(_within_one_se({k: arx_rows[k][1] for k in arx_ok}), key=lambda k: (int(k), arx_rows[k][0]))
@@ -232,7 +297,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         """Never worse than the ARX reference by more than the tolerance, on every output in every fold."""
         return bool(np.all(np.isfinite(E)) and np.all(E <= ref_E * (1.0 + SELECTION_TOLERANCE) + 1e-15))
 
-    # 3. greedy per output from the pure backbone, at every lag
+    # 3. greedy per output from the pure backbone, at every lag (and in every product family)
     for key, lg in fitted.items():
         say(f"lag {key}: residual options scored on the held blocks")
         cur = zero
@@ -250,8 +315,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     # 4. simulation-error training: (a) the best candidates as fitted and the best pure backbone
     #    after the short training; (b) every candidate of the search after the whole schedule,
     #    the best pure backbone first, then feed by feed, within the compute budget
-    if all(supports(lg.models[0]) for lg in fitted.values()):
-        ranked = sorted((k for k in pool if np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
+    trainable = {k for k, lg in fitted.items() if supports(lg.models[0])}  # the product families are not
+    if all(k in trainable for k in plain):
+        ranked = sorted((k for k in pool if k[0] in trainable and np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
         top = ranked[:CV_TRAIN_TOP]
         pure = [k for k in ranked if k[1] == zero]
         if pure and pure[0] not in top:
@@ -279,10 +345,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
     def n_params(key, combo):
         lg = fitted[key]
         m, opts = lg.models[-1], lg.options[-1]
-        n = sum(len(l) for l in m.lin_)
+        n = 0
         for j, i in enumerate(combo):
-            if i:
-                h = opts[j][i]
+            o = opts[j][i]
+            h, lin = o if isinstance(o, tuple) else (o, m.lin_[j])
+            n += int(np.count_nonzero(lin)) if isinstance(key, tuple) else len(lin)
+            if i and not isinstance(o, tuple):
                 n += h.weights_.size + h.centers_.size + h.sigmas_.size
         return int(n)
 
@@ -295,7 +363,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         key, combo, trained = k
         lab = fitted[key].models[-1].candidate_labels_
         parts = ",".join(lab[i] if i < len(lab) else str(i) for i in combo)
-        return f"lag {key} [{parts}]" + {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error"}[trained]
+        name = f"lag {key[0]} products" if isinstance(key, tuple) else f"lag {key}"
+        return f"{name} [{parts}]" + {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error"}[trained]
 
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
                         "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
@@ -309,10 +378,10 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         model = last_trained[chosen]
     if refit:  # the chosen structure refitted on the whole estimation record of every experiment
         say(f"lag {key}: the chosen structure refitted on the whole estimation record")
-        m = factory(key)
+        m = products(key[0]) if isinstance(key, tuple) else factory(key)
         recs = m._records(Ue, Ye, None)
         m.fit(Ue, Ye, None)
-        opts = m.residual_options(recs)
+        opts = product_options(m, recs)[0] if isinstance(key, tuple) else m.residual_options(recs)
         if all(i < len(o) for i, o in zip(combo, opts)):
             apply(m, opts, combo)
             if trained:
@@ -320,7 +389,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
             model = m
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
-    model.selected_ = {sm.output: ((i - 1) // nf if i else -1) for sm, i in zip(model.submodels, combo)}
+    prod_fam = isinstance(key, tuple)
+    model.selected_ = {sm.output: ((i - 1) // nf if i and not prod_fam else -1) for sm, i in zip(model.submodels, combo)}
     lab = model.candidate_labels_
     model.selection_ = {
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
@@ -331,6 +401,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
     }
+    if prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
+        model.selection_["products"] = {sm.output: list(t[:i]) for sm, t, i in zip(model.submodels, model.product_terms_, combo)}
     n_trained = sum(1 for k in pool if k[2] == SCHEDULE)
     if trained:
         model.sim_training_ = {"kept": [{"window": st["window"], "method": "gradient", "cv": True} for st in model.sim_training_["stages"]
@@ -339,7 +411,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit):
         model.sim_training_ = {"kept": [], "candidates_trained": n_trained}
     model.lags_tried_ = tried
     model.arx_reference_ = {"na": int(ref_key), "nb": int(ref_key), "lag": ref_key, "rule": "blocked cross-validation, 1-SE",
-                            "cv_nrmse": ref.tolist(), "cv_score_by_lag": {str(k): arx_rows[k][0] for k in fitted},
+                            "cv_nrmse": ref.tolist(), "cv_score_by_lag": {str(k): arx_rows[k][0] for k in plain},
                             "fitted_on": "estimation" if refit else "set1"}
     model.defer_gradient_ = False
     return model, tried

@@ -25,6 +25,7 @@ from hnfn_auv.ident.auv import BACKBONE_X_CLIP, BACKBONE_Y_CLIP, DEFAULT_HNFN, H
 from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_CANDIDATES, CoupledIdentifier, SubModelSpec, lagged_regressors, physics_terms,
                                        select_lags)
 from hnfn_auv.ident.crossval import select_cv
+from hnfn_auv.ident.frols import product_pool
 from hnfn_auv.ident.logs import LogData, LogError, split_log
 from hnfn_auv.ident.metrics import (MODES, excitation_warnings, excursions, residual_correlations, rmse_per_channel,
                                     stuck_predictions)
@@ -98,14 +99,16 @@ STRUCTURES: tuple[tuple[int, int, bool], ...] = ((1, 1, False), (2, 2, False), (
 
 
 def backbone_identifier(input_names, output_names, dt: float, lags: int, hnfn: Mapping | None = None,
-                        physics: bool = False) -> CoupledIdentifier:
+                        physics: bool = False, products: Sequence[str] = ()) -> CoupledIdentifier:
     """The default log identifier with lags n: one sub-model per output whose regressors are the ARX
     regressors (every input and every output at lags 0..n−1) and, with ``physics``, the products
     of the outputs at lag 0 (``identifier.physics_terms``); a backbone fitted by least squares
     (linear = ARX(n, n), or with the products at a ridge chosen on data set 2) and an HNFN on its
-    residual (candidates ``identifier.RESIDUAL_CANDIDATES``)."""
+    residual (candidates ``identifier.RESIDUAL_CANDIDATES``). ``products``: further product
+    regressors (``frols.product_pool``; coefficients 0 until the selection gives them one)."""
     base = tuple(input_names) + tuple(output_names)
     regs = lagged_regressors(base, lags) + (physics_terms(output_names) if physics else ())
+    regs = regs + tuple(p for p in products if p not in regs)
     subs = [SubModelSpec(o, regs, True, 0.009, 0.1, 0.0) for o in output_names]
     return CoupledIdentifier(input_names, output_names, subs, dt, hnfn={**LOG_HNFN, **dict(hnfn or {})},
                              hnfn_candidates=RESIDUAL_CANDIDATES, backbone=True, y_clip=BACKBONE_Y_CLIP,
@@ -202,7 +205,9 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
         if physics:  # the opt-in product family keeps the single hold-out of data set 2
             model, tried = select_lags(make, U1, Y1, None, U2, Y2, None, LAG_RANGE, say)
         else:  # the default: blocked cross-validation over the estimation records
-            model, tried = select_cv(make, U1, Y1, U2, Y2, LAG_RANGE, say)
+            pool = product_pool(ref.output_names)
+            with_products = lambda n: backbone_identifier(ref.input_names, ref.output_names, ref.dt, n, hnfn, products=pool)  # noqa: E731
+            model, tried = select_cv(make, U1, Y1, U2, Y2, LAG_RANGE, say, products=with_products)
         struct_info = {"family": "linear backbone + HNFN residual", "lags": model.max_lag + 1,
                        "selection_rule": "single hold-out (data set 2)" if physics else "blocked cross-validation", "tried": tried,
                        "arx_reference": model.arx_reference_, "residual_candidate": dict(model.selected_),

@@ -1,0 +1,105 @@
+"""Forward selection of product terms (ident/frols.py) and the product backbones of the blocked
+cross-validation (ident/crossval.py)."""
+
+import numpy as np
+import pytest
+
+from hnfn_auv.ident.crossval import FROLS_MAX_TERMS, select_cv
+from hnfn_auv.ident.frols import forward_select, product_pool
+from hnfn_auv.ident.from_logs import backbone_identifier
+
+
+def test_forward_select_recovers_the_terms_of_a_polynomial_narx_system():
+    # y(k+1) = 0.5 y + 0.4 u − 0.3 y² + 0.2 y u + noise; candidates beyond the forced linear part
+    rng = np.random.default_rng(3)
+    n = 3000
+    u = rng.uniform(-1, 1, n)
+    y = np.zeros(n)
+    for k in range(n - 1):
+        y[k + 1] = 0.5 * y[k] + 0.4 * u[k] - 0.3 * y[k] ** 2 + 0.2 * y[k] * u[k] + 0.01 * rng.standard_normal()
+    yk, uk, t = y[:-1], u[:-1], y[1:]
+    names = ["y*y", "y*u", "u*u", "|y|*y", "y*y*y", "u*u*u"]
+    cand = np.column_stack([yk**2, yk * uk, uk**2, np.abs(yk) * yk, yk**3, uk**3])
+    order, err = forward_select(np.column_stack([yk, uk, np.ones(n - 1)]), cand, t, 4)
+    assert {names[i] for i in order[:2]} == {"y*y", "y*u"}
+    # the ERR of each term is its share of the target's energy; after the true terms only noise is left
+    assert err[0] > err[1] > 1e-3 and all(e < 1e-5 for e in err[2:])
+    # a hand check of the first ratio: the best single term's share of the linear residual's energy
+    F = np.column_stack([yk, uk, np.ones(n - 1)])
+    r = t - F @ np.linalg.lstsq(F, t, rcond=None)[0]
+    w = cand[:, order[0]] - F @ np.linalg.lstsq(F, cand[:, order[0]], rcond=None)[0]
+    assert err[0] == pytest.approx((w @ r) ** 2 / (w @ w) / (t @ t), rel=1e-6)
+
+
+def test_forward_select_on_linear_data_takes_nothing_of_weight():
+    rng = np.random.default_rng(4)
+    n = 2000
+    u = rng.uniform(-1, 1, n)
+    y = np.zeros(n)
+    for k in range(n - 1):
+        y[k + 1] = 0.7 * y[k] + 0.3 * u[k] + 0.01 * rng.standard_normal()
+    yk, uk = y[:-1], u[:-1]
+    _, err = forward_select(np.column_stack([yk, uk, np.ones(n - 1)]), np.column_stack([yk**2, np.abs(yk) * yk]), y[1:], 2)
+    assert sum(err) < 1e-5
+
+
+def test_product_pool_names_every_pair_square_and_abs_term():
+    assert product_pool(["u", "v"]) == ("u*u", "u*v", "v*v", "|u|*u", "|v|*v")
+
+
+def _two_output_system(n, seed):
+    rng = np.random.default_rng(seed)
+    U = np.repeat(rng.uniform(-1, 1, n // 15 + 1), 15)[:n, None]
+    Y = np.zeros((n, 2))
+    for k in range(n - 1):
+        Y[k + 1, 0] = 0.8 * Y[k, 0] + 0.2 * U[k, 0] - 0.3 * Y[k, 0] * Y[k, 1]
+        Y[k + 1, 1] = 0.7 * Y[k, 1] + 0.3 * U[k, 0] + 0.2 * Y[k, 0] ** 2
+    return U, Y + 0.002 * rng.standard_normal(Y.shape)
+
+
+def test_cv_takes_the_true_product_terms_into_the_backbone():
+    U, Y = _two_output_system(1200, 1)
+    names = ("a", "b")
+    make = lambda n: _no_residual(backbone_identifier(("d",), names, 1.0, n))  # noqa: E731
+    prod = lambda n: _no_residual(backbone_identifier(("d",), names, 1.0, n, products=product_pool(names)))  # noqa: E731
+    model, tried = select_cv(make, [U[:900]], [Y[:900]], [U[900:]], [Y[900:]], lags=(1,), products=prod)
+    assert model.selection_["chosen"].startswith("lag 1 products")
+    assert model.selection_["products"] == {"a": ["a*b"], "b": ["a*a"]}
+    coef = [dict(zip(sm.regressors, lin[1:])) for sm, lin in zip(model.submodels, model.lin_)]
+    assert coef[0]["a*b"] == pytest.approx(-0.3, abs=0.02) and coef[1]["a*a"] == pytest.approx(0.2, abs=0.02)
+    assert all(abs(v) == 0.0 for c in coef for k, v in c.items() if "*" in k and k not in ("a*b", "a*a"))
+    # admissible only within 1 % of the ARX reference on every output in every fold, as every candidate
+    ch = tried[model.selection_["chosen"]]
+    arx = np.array(tried["lag 1 [none,none]"]["fold_nrmse"])
+    assert ch["admissible"] and np.all(np.array(ch["fold_nrmse"]) <= 1.01 * arx)
+    # on a fresh record the free run is far better than ARX(1, 1) fitted on the same records
+    from hnfn_auv.ident.arx import ARXModel
+
+    Uf, Yf = _two_output_system(800, 9)
+    arx_m = ARXModel(1, 1).fit(Y, U)
+    e_h = np.sqrt(np.mean((model.predict(Uf, Yf, None, "free_run")[4:] - Yf[4:]) ** 2, axis=0))
+    e_a = np.sqrt(np.mean((arx_m.simulate(Yf, Uf, "free_run", n_initial=4)[4:] - Yf[4:]) ** 2, axis=0))
+    assert np.all(e_h < 0.25 * e_a), (e_h, e_a)
+
+
+def _no_residual(m):
+    m.hnfn_candidates = []  # the product backbones alone: keeps the test fast
+    return m
+
+
+def test_product_options_start_from_arx_and_add_terms_in_order():
+    from hnfn_auv.ident.crossval import product_options
+
+    U, Y = _two_output_system(600, 2)
+    m = backbone_identifier(("d",), ("a", "b"), 1.0, 1, products=product_pool(("a", "b")))
+    recs = m._records([U], [Y], None)
+    m.fit([U], [Y], None)
+    opts, terms = product_options(m, recs)
+    for j in range(2):
+        lin0 = opts[j][0][1]
+        prod = m._product_mask(j)
+        assert np.all(lin0[1:][prod] == 0.0)  # option 0 is the linear backbone, ARX itself
+        assert len(opts[j]) == 1 + len(terms[j]) <= 1 + FROLS_MAX_TERMS
+        for t in range(1, len(opts[j])):
+            nz = [m.submodels[j].regressors[i] for i in np.flatnonzero(opts[j][t][1][1:] * prod)]
+            assert sorted(nz) == sorted(terms[j][:t])
