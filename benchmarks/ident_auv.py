@@ -199,6 +199,7 @@ def bench_log(name, log, say, validation=None):
         "ARX (set-2 orders)": {"rmse": rmse_cols(Yv, free(lambda p: arx2.simulate(p.Y, p.U, "free_run", n_initial=k0)), names),
                                "fit_s": None, "orders": [arx2.na, arx2.nb]},
     }
+    out["HNFN"]["cv_best_products"] = _best_product_candidate(st)
     if len(PV) > 1:  # several validation records: each one's free run as well
         for key, f in (("HNFN", lambda p: res.model.predict(p.U, p.Y, None, "free_run", n_initial=k0)),
                        ("ARX", lambda p: res.arx.simulate(p.Y, p.U, "free_run", n_initial=k0))):
@@ -247,6 +248,21 @@ def bench_kvlcc2_blind(D: Path, say):
     out = bench_log("KVLCC2 blind (HSVA -> MARIN)", est, say, validation=val)
     out["records"] = {"estimation": [lg.source for lg in est], "validation": ["MARIN zz_10 (model scale)", "MARIN tc_35 (model scale)"]}
     return out
+
+
+def _best_product_candidate(st) -> dict | None:
+    """The product-backbone candidate with the lowest CV score (``hnfn_structure.tried``): whether
+    the every-fold rule admitted it and its held-block errors / the ARX reference's, per fold and
+    output (how often and by how much it loses where it is blocked)."""
+    tried, ref = st.get("tried", {}), st.get("arx_reference", {})
+    arx = tried.get(f"lag {ref.get('lag')} [" + ",".join(["none"] * len(st.get("residual_candidate", {}))) + "]")
+    prods = {k: v for k, v in tried.items() if " products [" in k and isinstance(v, dict)}
+    if not prods or arx is None:
+        return None
+    k = min(prods, key=lambda k: prods[k]["cv_score"])
+    ratio = (np.array(prods[k]["fold_nrmse"]) / np.array(arx["fold_nrmse"])).tolist()
+    return {"candidate": k, "cv_score": prods[k]["cv_score"], "cv_score_arx": arx["cv_score"], "admissible": prods[k]["admissible"],
+            "fold_ratio_to_arx": ratio}
 
 
 def _logdata(name, U, Y, dt, inputs, outputs, t0=0.0):

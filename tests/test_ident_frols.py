@@ -4,7 +4,7 @@ cross-validation (ident/crossval.py)."""
 import numpy as np
 import pytest
 
-from hnfn_auv.ident.crossval import FROLS_MAX_TERMS, select_cv
+from hnfn_auv.ident.crossval import FROLS_MAX_TERMS, FROLS_RIDGES, select_cv
 from hnfn_auv.ident.frols import forward_select, product_pool
 from hnfn_auv.ident.from_logs import backbone_identifier
 
@@ -99,7 +99,12 @@ def test_product_options_start_from_arx_and_add_terms_in_order():
         lin0 = opts[j][0][1]
         prod = m._product_mask(j)
         assert np.all(lin0[1:][prod] == 0.0)  # option 0 is the linear backbone, ARX itself
-        assert len(opts[j]) == 1 + len(terms[j]) <= 1 + FROLS_MAX_TERMS
-        for t in range(1, len(opts[j])):
-            nz = [m.submodels[j].regressors[i] for i in np.flatnonzero(opts[j][t][1][1:] * prod)]
+        nr = len(FROLS_RIDGES)
+        assert len(opts[j]) == 1 + len(terms[j]) * nr and len(terms[j]) <= FROLS_MAX_TERMS
+        for i in range(1, len(opts[j])):
+            t = (i - 1) // nr + 1  # the first t terms, at ridge FROLS_RIDGES[(i - 1) % nr]
+            nz = [m.submodels[j].regressors[q] for q in np.flatnonzero(opts[j][i][1][1:] * prod)]
             assert sorted(nz) == sorted(terms[j][:t])
+        # a larger ridge shrinks the product coefficients
+        c = [np.abs(opts[j][1 + r][1][1:][prod]).sum() for r in range(nr)]
+        assert c[0] > c[-1]

@@ -51,8 +51,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
-                                       SELECTION_TOLERANCE, _pooled)
+from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
+                                       SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "blocked_folds", "select_cv"]
 
@@ -145,6 +145,9 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
 
 PRODUCT_KEY = "products"  # the key (n, PRODUCT_KEY) of the product-backbone family of lag n
 FROLS_MAX_TERMS = 3       # product terms per sub-model: the first 1..3 of forward selection compete [choice: the pool has 2-9 terms; speed]
+# each also with its product coefficients shrunk by these relative ridges (None: least squares) [choice:
+# identifier.PRODUCT_RIDGES' two larger ones; one-step least squares of quadratic terms is often too strong in free run]
+FROLS_RIDGES = (None, 1e-2, 1.0)
 
 
 def _lag(key) -> int:
@@ -171,14 +174,22 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
         opts = [(m.models_[j], m.lin_[j].copy())]
         for t in range(1, len(order) + 1):
             cols = np.concatenate([lin, pidx[order[:t]]])
-            th = lstsq_scaled(np.column_stack([X[:, cols], one]), y[:, None])[:, 0]
-            v = np.zeros(X.shape[1] + 1)
-            v[0] = th[-1]
-            v[1:][cols] = th[:-1]
-            opts.append((m.models_[j], v))
+            A = np.column_stack([X[:, cols], one])
+            for ridge in FROLS_RIDGES:
+                if ridge is None:
+                    th = lstsq_scaled(A, y[:, None])[:, 0]
+                else:  # the product terms shrunk (the linear part at the backbone's numerical ridge)
+                    lam = np.full(A.shape[1], LINEAR_RIDGE)
+                    lam[len(lin):-1] = ridge
+                    th = _ridge_solve(A, y, lam)
+                v = np.zeros(X.shape[1] + 1)
+                v[0] = th[-1]
+                v[1:][cols] = th[:-1]
+                opts.append((m.models_[j], v))
         options.append(opts)
         terms.append([sm.regressors[i] for i in pidx[order]])
-    m.candidate_labels_ = ["none"] + [f"products:{t}" for t in range(1, FROLS_MAX_TERMS + 1)]
+    m.candidate_labels_ = ["none"] + [f"products:{t}" + ("" if r is None else f" ridge {r:g}")
+                                      for t in range(1, FROLS_MAX_TERMS + 1) for r in FROLS_RIDGES]
     m.product_terms_ = terms
     return options, terms
 
@@ -402,7 +413,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
     }
     if prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
-        model.selection_["products"] = {sm.output: list(t[:i]) for sm, t, i in zip(model.submodels, model.product_terms_, combo)}
+        nr = len(FROLS_RIDGES)
+        model.selection_["products"] = {sm.output: list(t[:(i - 1) // nr + 1 if i else 0])
+                                        for sm, t, i in zip(model.submodels, model.product_terms_, combo)}
     n_trained = sum(1 for k in pool if k[2] == SCHEDULE)
     if trained:
         model.sim_training_ = {"kept": [{"window": st["window"], "method": "gradient", "cv": True} for st in model.sim_training_["stages"]
