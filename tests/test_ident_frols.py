@@ -45,6 +45,53 @@ def test_forward_select_on_linear_data_takes_nothing_of_weight():
 
 def test_product_pool_names_every_pair_square_and_abs_term():
     assert product_pool(["u", "v"]) == ("u*u", "u*v", "v*v", "|u|*u", "|v|*v")
+    assert product_pool(["y"], ["d"]) == ("y*y", "|y|*y", "d*d", "|d|*d", "y*d")
+
+
+def test_input_products_predict_as_their_regression_data_and_give_the_exact_sensitivity():
+    # a backbone with every kind of product term: the compiled one-step prediction equals the
+    # backbone applied to the regression data, and dŷ/du matches central finite differences
+    rng = np.random.default_rng(5)
+    m = backbone_identifier(("d", "e"), ("y", "z"), 1.0, 1, products=product_pool(("y", "z"), ("d", "e")))
+    U = rng.uniform(-1, 1, (300, 2))
+    Y = rng.uniform(-1, 1, (300, 2))
+    m.hnfn_candidates = []
+    m.fit([U], [Y], None)
+    for j, sm in enumerate(m.submodels):  # give every product term a coefficient
+        prod = m._product_mask(j)
+        m.lin_[j][1:][prod] = rng.uniform(-0.5, 0.5, prod.sum())
+    m._pack()
+    P = m.predict(U, Y, None, "one_step")
+    for j in range(2):
+        X, t = m.regression_data(j, U, Y, None)
+        base = Y[m.max_lag:-1, j]
+        assert np.allclose(P[m.max_lag + 1:, j], base + m.lin_[j][0] + X @ m.lin_[j][1:], atol=1e-12)
+    u0, y0 = np.array([0.3, -0.4]), np.array([0.2, 0.5])
+    S = m.sensitivity_at(u0, y0)
+    h = 1e-6
+    for i in range(2):
+        du = np.zeros(2)
+        du[i] = h
+        fd = (m.predict_one(u0 + du, y0, u_prev=u0) - m.predict_one(u0 - du, y0, u_prev=u0)) / (2 * h)
+        assert np.allclose(S[:, i], fd, atol=1e-6), (i, S[:, i], fd)
+
+
+def test_cv_takes_input_product_terms_into_the_backbone():
+    # y(k+1) = 0.7 y + 0.3 d − 0.2 d² + 0.15 y d: the input terms of the pool are found
+    rng = np.random.default_rng(6)
+    n = 1200
+    d = np.repeat(rng.uniform(-1, 1, n // 10 + 1), 10)[:n]
+    y = np.zeros(n)
+    for k in range(n - 1):
+        y[k + 1] = 0.7 * y[k] + 0.3 * d[k] - 0.2 * d[k] ** 2 + 0.15 * y[k] * d[k]
+    y += 0.002 * rng.standard_normal(n)
+    U, Y = d[:, None], y[:, None]
+    make = lambda n: _no_residual(backbone_identifier(("d",), ("y",), 1.0, n))  # noqa: E731
+    prod = lambda n: _no_residual(backbone_identifier(("d",), ("y",), 1.0, n, products=product_pool(("y",), ("d",))))  # noqa: E731
+    model, _ = select_cv(make, [U[:900]], [Y[:900]], [U[900:]], [Y[900:]], lags=(1,), products=prod)
+    assert sorted(model.selection_["products"]["y"]) == ["d*d", "y*d"]
+    coef = dict(zip(model.submodels[0].regressors, model.lin_[0][1:]))
+    assert coef["d*d"] == pytest.approx(-0.2, abs=0.01) and coef["y*d"] == pytest.approx(0.15, abs=0.01)
 
 
 def _two_output_system(n, seed):

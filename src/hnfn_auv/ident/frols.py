@@ -75,10 +75,14 @@ def forward_select(forced: np.ndarray, candidates: np.ndarray, y: np.ndarray, ma
     return chosen, errs
 
 
-def product_pool(outputs) -> tuple[str, ...]:
-    """The candidate nonlinear terms of the log identifier's backbone: every product of two fed-back
-    outputs at lag 0, squares included (``"u*r"``, ``"v*v"``: Coriolis / centripetal and
-    second-order terms), and |y|y of each (``"|u|*u"``: quadratic damping). The same pool for every
-    data set; forward selection picks from it per sub-model."""
-    outs = list(outputs)
-    return tuple(f"{a}*{b}" for i, a in enumerate(outs) for b in outs[i:]) + tuple(f"|{a}|*{a}" for a in outs)
+def product_pool(outputs, inputs=()) -> tuple[str, ...]:
+    """The candidate nonlinear terms of the log identifier's backbone, all at lag 0: every product
+    of two fed-back outputs, squares included (``"u*r"``, ``"v*v"``: Coriolis / centripetal and
+    second-order terms), |y|y of each (``"|u|*u"``: quadratic damping), the same of the inputs
+    (``"delta*delta"``, ``"|delta|*delta"``) and every output times every input (``"u*delta"``).
+    The same pool for every data set; forward selection picks from it per sub-model."""
+    def sq(names):
+        names = list(names)
+        return tuple(f"{a}*{b}" for i, a in enumerate(names) for b in names[i:]) + tuple(f"|{a}|*{a}" for a in names)
+
+    return sq(outputs) + sq(inputs) + tuple(f"{y}*{u}" for y in outputs for u in inputs)

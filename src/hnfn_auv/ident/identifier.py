@@ -169,16 +169,23 @@ class CoupledIdentifier:
         self.guard_count_ = 0
 
     def _product(self, output: str, name: str) -> tuple[int, int, int]:
-        """``"a*b"`` (ỹ_a(k) ỹ_b(k)) or ``"|a|*b"`` (|ỹ_a(k)| ỹ_b(k)): a product of two fed-back
-        outputs at lag 0 (:func:`physics_terms`), as (kind, index of a, index of b)."""
+        """``"a*b"`` (a(k) b(k)) or ``"|a|*b"`` (|a(k)| b(k)) at lag 0, as (kind, index of a, index
+        of b): a product of two fed-back outputs (:func:`physics_terms`), of two inputs, or
+        ``"y*u"`` of an output and an input (``frols.product_pool``)."""
         left, right = name.split("*", 1)
         absolute = len(left) > 2 and left[0] == "|" and left[-1] == "|"
         a = left[1:-1] if absolute else left
-        for f in (a, right):
-            if f not in self.output_names:
-                raise ValueError(f"sub-model {output!r}: product regressor {name!r}: {f!r} is not an output "
-                                 f"{self.output_names} (products are of fed-back outputs at lag 0)")
-        return (K.KIND_ABS_PRODUCT if absolute else K.KIND_PRODUCT, self.output_names.index(a), self.output_names.index(right))
+        ys, us = self.output_names, self.input_names
+        if a in ys and right in ys:
+            return (K.KIND_ABS_PRODUCT if absolute else K.KIND_PRODUCT, ys.index(a), ys.index(right))
+        if a in us and right in us:
+            return (K.KIND_ABS_UU_PRODUCT if absolute else K.KIND_UU_PRODUCT, us.index(a), us.index(right))
+        if a in ys and right in us and not absolute:
+            return (K.KIND_YU_PRODUCT, ys.index(a), us.index(right))
+        bad = [f for f in (a, right) if f not in ys + us]
+        what = f"{bad[0]!r} is not an output {ys} or an input {us}" if bad else "the factors do not fit"
+        raise ValueError(f"sub-model {output!r}: product regressor {name!r}: {what}; expected 'a*b' or '|a|*b' of two "
+                         f"outputs or of two inputs, or 'y*u' of an output and an input (all at lag 0)")
 
     # ------------------------------------------------------------------ data preparation
     @property
@@ -228,6 +235,10 @@ class CoupledIdentifier:
                 continue
             if kind == K.KIND_ABS_PRODUCT:
                 cols.append(np.abs(Yr[ks, idx]) * Yr[ks, lag])
+                continue
+            if kind in (K.KIND_UU_PRODUCT, K.KIND_ABS_UU_PRODUCT, K.KIND_YU_PRODUCT):
+                first = Yr[ks, idx] if kind == K.KIND_YU_PRODUCT else U[ks, idx]
+                cols.append((np.abs(first) if kind == K.KIND_ABS_UU_PRODUCT else first) * U[ks, lag])
                 continue
             src = U if kind == K.KIND_INPUT else Yr if kind == K.KIND_OUTPUT else A
             cols.append(src[ks - lag, idx])

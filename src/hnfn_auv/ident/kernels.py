@@ -50,7 +50,8 @@ from hnfn_auv.hnfn.kernels import _bp_update_ws, _input_gradient_ws, forward_cor
 # The flat-buffer kernels (``coupled_step``, ``coupled_run``, ``packed_step``) stay importable for
 # composition by other kernels but are not public API: :class:`hnfn_auv.ident.identifier.CoupledIdentifier`
 # is the named structure around them.
-__all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "SI_COLUMNS"]
+__all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "KIND_UU_PRODUCT", "KIND_ABS_UU_PRODUCT",
+           "KIND_YU_PRODUCT", "SI_COLUMNS"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
 
@@ -59,6 +60,9 @@ KIND_OUTPUT = 1
 KIND_AUX = 2
 KIND_PRODUCT = 3      # ỹ_idx(k) · ỹ_lag(k): a product of two fed-back outputs (the lag slot holds the 2nd index)
 KIND_ABS_PRODUCT = 4  # |ỹ_idx(k)| · ỹ_lag(k)
+KIND_UU_PRODUCT = 5   # u_idx(k) · u_lag(k): a product of two inputs at lag 0
+KIND_ABS_UU_PRODUCT = 6  # |u_idx(k)| · u_lag(k)
+KIND_YU_PRODUCT = 7   # ỹ_idx(k) · u_lag(k): a fed-back output times an input
 
 
 @njit(cache=True)
@@ -101,6 +105,12 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
             v = hy[0, idx] * hy[0, lag]
         elif kind == KIND_ABS_PRODUCT:
             v = abs(hy[0, idx]) * hy[0, lag]
+        elif kind == KIND_UU_PRODUCT:
+            v = hu[0, idx] * hu[0, lag]
+        elif kind == KIND_ABS_UU_PRODUCT:
+            v = abs(hu[0, idx]) * hu[0, lag]
+        elif kind == KIND_YU_PRODUCT:
+            v = hy[0, idx] * hu[0, lag]
         else:
             v = aux[idx]
         if lim > 0.0 and kind >= KIND_PRODUCT:
@@ -127,6 +137,26 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
                 inside[q] = 0.0
         x[q] = xq
     return lin, N
+
+
+@njit(cache=True)
+def _product_sensitivity(kind, a, b, coef, used, hy, hu, out):
+    """Add d(coef · term)/du(k) of a product term with an input to ``out`` (nu,); nothing where the
+    term was clipped to its training range (``used`` differs from the unclipped value)."""
+    if kind == KIND_UU_PRODUCT:
+        if used != hu[0, a] * hu[0, b]:
+            return
+        out[a] += coef * hu[0, b]
+        out[b] += coef * hu[0, a]
+    elif kind == KIND_ABS_UU_PRODUCT:
+        if used != abs(hu[0, a]) * hu[0, b]:
+            return
+        out[a] += coef * np.sign(hu[0, a]) * hu[0, b]
+        out[b] += coef * abs(hu[0, a])
+    else:
+        if used != hy[0, a] * hu[0, b]:
+            return
+        out[b] += coef * hy[0, a]
 
 
 @njit(cache=True)
@@ -283,6 +313,8 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
                     sens[o, RI[ro + q, 1]] += RF[ro + q, 2]
                     if q < N:
                         direct = True
+                elif RI[ro + q, 0] >= KIND_UU_PRODUCT and RF[ro + q, 2] != 0.0:
+                    _product_sensitivity(RI[ro + q, 0], RI[ro + q, 1], RI[ro + q, 2], RF[ro + q, 2], raw_w[q], hy, hu, sens[o])
         nonzero = False  # a residual HNFN with all-zero consequents outputs exactly 0 (gradient 0): skip it
         for m in range(wo, wo + M * R):
             if wf[m] != 0.0:
