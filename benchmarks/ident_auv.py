@@ -16,7 +16,9 @@ Protocol (fixed before the run, the same for every data set)
   chosen by blocked cross-validation over the estimation record (``crossval.select_cv``: 4
   contiguous folds, free-run score on the held block from a common measured start of 4
   samples; admissible only if within 1 % of the CV-chosen ARX on every output in every fold;
-  the best admissible CV score; the chosen structure refitted on the whole estimation record).
+  the best admissible CV score; the chosen structure refitted on the whole estimation record);
+  since branch i9narx also backbones with product terms chosen by forward selection in every fold
+  (``crossval.product_options``) in the same search.
   For our plant ``fit_auv_identifier`` (the single hold-out of ``identifier.select_lags``).
   ``--physics``: the product family, single hold-out. Nothing is set per data set.
 * ARX: least squares on the records of the HNFN's final fit (the whole estimation record), orders

@@ -20,6 +20,16 @@ cross-validation"):
   stability guard), in every fold on its training records: the best pure backbone first, then
   the others feed by feed in turn, each feed's by CV score as fitted, within a fixed compute
   budget (``CV_TRAIN_BUDGET``).
+* **Product backbones** (with ``products``; ``identify_log`` always gives it). For every lag n a
+  second family (n, ``PRODUCT_KEY``): in every fold, on its training records, the sub-models
+  also carry the product terms of ``frols.product_pool`` (outputs × outputs, |y|y, inputs ×
+  inputs, |u|u, outputs × inputs, all at lag 0); forward selection by orthogonal least squares
+  (``frols.forward_select``, the ARX regressors and the intercept forced in) orders them per
+  sub-model, and the options of a sub-model are the linear backbone (ARX) and linear + the first
+  t = 1..``FROLS_MAX_TERMS`` terms, refitted by least squares and at the ridges of
+  ``FROLS_RIDGES`` (``product_options``). They enter the same greedy per-output search from
+  ARX, under the same admissibility, the same score; the family never gets a residual HNFN or the
+  simulation-error training (the windowed simulation covers input and output regressors only).
 * **Score.** Free-run RMSE of every output on the held block, divided by the output's standard
   deviation over the whole estimation record; per fold the root mean square over the outputs;
   the CV score is the mean over the folds. Every candidate, whatever its lag, starts from the
@@ -39,8 +49,8 @@ cross-validation"):
   error training if it was chosen trained; ``identify_log`` fits the ARX baseline on the same
   records. With ``refit=False`` the last fold's model (fitted on set 1) is returned.
 
-Validation records are never seen. The physics (product) family keeps the single hold-out rule
-of :func:`~hnfn_auv.ident.identifier.select_lags`.
+Validation records are never seen. The opt-in physics family of ``identify_log(physics=True)``
+keeps the single hold-out rule of :func:`~hnfn_auv.ident.identifier.select_lags`.
 """
 
 from __future__ import annotations
