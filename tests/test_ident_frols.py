@@ -9,14 +9,20 @@ from hnfn_auv.ident.frols import forward_select, product_pool
 from hnfn_auv.ident.from_logs import backbone_identifier
 
 
-def test_forward_select_recovers_the_terms_of_a_polynomial_narx_system():
-    # y(k+1) = 0.5 y + 0.4 u − 0.3 y² + 0.2 y u + noise; candidates beyond the forced linear part
-    rng = np.random.default_rng(3)
-    n = 3000
+def _siso(n, seed, f, noise=0.01):
+    """u uniform in ±1, y(k+1) = f(y(k), u(k)) + noise (process noise, standard deviation ``noise``)."""
+    rng = np.random.default_rng(seed)
     u = rng.uniform(-1, 1, n)
     y = np.zeros(n)
     for k in range(n - 1):
-        y[k + 1] = 0.5 * y[k] + 0.4 * u[k] - 0.3 * y[k] ** 2 + 0.2 * y[k] * u[k] + 0.01 * rng.standard_normal()
+        y[k + 1] = f(y[k], u[k]) + noise * rng.standard_normal()
+    return u, y
+
+
+def test_forward_select_recovers_the_terms_of_a_polynomial_narx_system():
+    # y(k+1) = 0.5 y + 0.4 u − 0.3 y² + 0.2 y u + noise; candidates beyond the forced linear part
+    n = 3000
+    u, y = _siso(n, 3, lambda y, u: 0.5 * y + 0.4 * u - 0.3 * y**2 + 0.2 * y * u)
     yk, uk, t = y[:-1], u[:-1], y[1:]
     names = ["y*y", "y*u", "u*u", "|y|*y", "y*y*y", "u*u*u"]
     cand = np.column_stack([yk**2, yk * uk, uk**2, np.abs(yk) * yk, yk**3, uk**3])
@@ -32,12 +38,8 @@ def test_forward_select_recovers_the_terms_of_a_polynomial_narx_system():
 
 
 def test_forward_select_on_linear_data_takes_nothing_of_weight():
-    rng = np.random.default_rng(4)
     n = 2000
-    u = rng.uniform(-1, 1, n)
-    y = np.zeros(n)
-    for k in range(n - 1):
-        y[k + 1] = 0.7 * y[k] + 0.3 * u[k] + 0.01 * rng.standard_normal()
+    u, y = _siso(n, 4, lambda y, u: 0.7 * y + 0.3 * u)
     yk, uk = y[:-1], u[:-1]
     _, err = forward_select(np.column_stack([yk, uk, np.ones(n - 1)]), np.column_stack([yk**2, np.abs(yk) * yk]), y[1:], 2)
     assert sum(err) < 1e-5

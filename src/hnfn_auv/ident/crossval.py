@@ -222,40 +222,38 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     def pieces(m, spec):
         return m._records([Ue[r][a:b] for r, a, b in spec], [Ye[r][a:b] for r, a, b in spec], None)
 
-    # 1. per lag and fold: backbone and residual options on the fold's training records
+    def family(key, make, options_of, errors):
+        """The fold models of ``make()`` fitted on every fold's training records and their options
+        (``options_of(model, records)``), or None if a fold cannot be fitted (too few samples)."""
+        models, options = [], []
+        try:
+            for f in fl:
+                m = make()
+                tr = pieces(m, f["train"])
+                m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], None)
+                models.append(m)
+                options.append(options_of(m, tr))
+        except errors:
+            return None
+        lg = _Lag(key, models, options)
+        lg.n_opt = [min(len(o[j]) for o in options) for j in range(len(models[0].submodels))]
+        return lg
+
+    # 1. per lag and fold: backbone and residual options on the fold's training records; with
+    # ``products`` also the product family of the lag (the backbone plus forward-selected terms)
     fitted: dict = {}
     for key in lags:
         say(f"lag {key}: backbone + residual HNFN candidates in {K} folds")
-        models, options = [], []
-        try:
-            for f in fl:
-                m = factory(key)
-                tr = pieces(m, f["train"])
-                m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], None)
-                models.append(m)
-                options.append(m.residual_options(tr))
-        except ValueError:  # too few samples for this many regressors
+        lg = family(key, lambda: factory(key), lambda m, tr: m.residual_options(tr), ValueError)
+        if lg is None:
             continue
-        lg = _Lag(key, models, options)
-        lg.n_opt = [min(len(o[j]) for o in options) for j in range(len(models[0].submodels))]
         fitted[key] = lg
-        if products is None:
-            continue
-        # the product family of lag n: the same backbone plus forward-selected product terms
-        say(f"lag {key}: backbones with forward-selected product terms in {K} folds")
-        models, options = [], []
-        try:
-            for f in fl:
-                m = products(key)
-                tr = pieces(m, f["train"])
-                m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], None)
-                models.append(m)
-                options.append(product_options(m, tr)[0])
-        except (ValueError, np.linalg.LinAlgError):
-            continue
-        lg = _Lag((key, PRODUCT_KEY), models, options)
-        lg.n_opt = [min(len(o[j]) for o in options) for j in range(len(models[0].submodels))]
-        fitted[(key, PRODUCT_KEY)] = lg
+        if products is not None:
+            say(f"lag {key}: backbones with forward-selected product terms in {K} folds")
+            lg = family((key, PRODUCT_KEY), lambda: products(key), lambda m, tr: product_options(m, tr)[0],
+                        (ValueError, np.linalg.LinAlgError))
+            if lg is not None:
+                fitted[(key, PRODUCT_KEY)] = lg
     if not fitted:
         raise ValueError("blocked cross-validation: no lag could be fitted in every fold")
     # the common start of every held block: the first `start` samples measured, scored after them
