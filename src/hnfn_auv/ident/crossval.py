@@ -24,6 +24,16 @@ cross-validation"):
   candidates with a residual also compete after the **antecedent stages**
   (``simerror.ANTECEDENT_STAGES``: centres and widths of the residual HNFN trained too,
   continued from each fold's schedule-trained model): a variant, chosen only by its CV score.
+* **Product backbones** (with ``products``; ``identify_log`` always gives it). For every lag n a
+  second family (n, ``PRODUCT_KEY``): in every fold, on its training records, the sub-models
+  also carry the product terms of ``frols.product_pool`` (outputs × outputs, |y|y, inputs ×
+  inputs, |u|u, outputs × inputs, all at lag 0); forward selection by orthogonal least squares
+  (``frols.forward_select``, the ARX regressors and the intercept forced in) orders them per
+  sub-model, and the options of a sub-model are the linear backbone (ARX) and linear + the first
+  t = 1..``FROLS_MAX_TERMS`` terms, refitted by least squares and at the ridges of
+  ``FROLS_RIDGES`` (``product_options``). They enter the same greedy per-output search from
+  ARX, under the same admissibility, the same score; the family never gets a residual HNFN or the
+  simulation-error training (the windowed simulation covers input and output regressors only).
 * **Score.** Free-run RMSE of every output on the held block, divided by the output's standard
   deviation over the whole estimation record; per fold the root mean square over the outputs;
   the CV score is the mean over the folds. Every candidate, whatever its lag, starts from the
@@ -43,8 +53,8 @@ cross-validation"):
   error training if it was chosen trained; ``identify_log`` fits the ARX baseline on the same
   records. With ``refit=False`` the last fold's model (fitted on set 1) is returned.
 
-Validation records are never seen. The physics (product) family keeps the single hold-out rule
-of :func:`~hnfn_auv.ident.identifier.select_lags`.
+Validation records are never seen. The opt-in physics family of ``identify_log(physics=True)``
+keeps the single hold-out rule of :func:`~hnfn_auv.ident.identifier.select_lags`.
 """
 
 from __future__ import annotations
@@ -55,8 +65,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
-                                       SELECTION_TOLERANCE, _pooled)
+from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
+                                       SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "blocked_folds", "select_cv"]
 
@@ -148,12 +158,15 @@ class _Lag:
 
 
 def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, progress=None, folds: int = CV_FOLDS,
-              refit: bool | None = None, *, aux: Callable | None = None, lag_of: Callable | None = None,
-              arx_keys: Sequence | None = None, train: bool = True):
+              refit: bool | None = None, products: Callable | None = None, *, aux: Callable | None = None,
+              lag_of: Callable | None = None, arx_keys: Sequence | None = None, train: bool = True):
     """Choose the structure of the backbone family by blocked cross-validation (module docstring).
 
     ``factory(n)`` makes an unfitted backbone-family identifier of lag n; ``U1, Y1, U2, Y2`` are
     lists of records, ``U1[r]``/``U2[r]`` the contiguous set-1 / set-2 parts of record r.
+    ``products(n)``: an unfitted identifier of lag n whose sub-models also carry the candidate
+    product regressors (``frols.product_pool``): then the product backbones chosen by forward
+    selection compete too (module docstring, "Product backbones").
     Returns ``(model, tried)``: the chosen structure fitted on the estimation records (``refit``,
     default ``CV_REFIT``; else on set 1, the last fold) and the CV record of every candidate.
 
@@ -166,10 +179,63 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     from hnfn_auv.hnfn.model import _one_blas_thread
 
     with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
-        return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux, lag_of or int, arx_keys, train)
+        return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products, aux, lag_of or int, arx_keys,
+                          train)
 
 
-def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, lag_of=int, arx_keys=None, train=True):
+PRODUCT_KEY = "products"  # the key (n, PRODUCT_KEY) of the product-backbone family of lag n
+FROLS_MAX_TERMS = 3       # product terms per sub-model: the first 1..3 of forward selection compete [choice: the pool has 2-9 terms; speed]
+# each also with its product coefficients shrunk by these relative ridges (None: least squares) [choice:
+# identifier.PRODUCT_RIDGES' two larger ones; one-step least squares of quadratic terms is often too strong in free run]
+FROLS_RIDGES = (None, 1e-2, 1.0)
+
+
+def _is_product(key) -> bool:
+    """Whether a candidate key is a product family's, (structure key, PRODUCT_KEY)."""
+    return isinstance(key, tuple) and len(key) == 2 and key[1] == PRODUCT_KEY
+
+
+def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
+    """The backbone options of a fitted product-family model ``m`` on ``recs``: per sub-model
+    [(zero HNFN, the linear backbone = ARX)] + [(zero HNFN, linear + the first t product terms of
+    forward selection (``frols.forward_select``, the linear regressors and intercept forced in),
+    refitted by least squares) for t = 1..``FROLS_MAX_TERMS``], and the terms in the order taken."""
+    from hnfn_auv.ident.arx import lstsq_scaled
+    from hnfn_auv.ident.frols import forward_select
+
+    options, terms = [], []
+    for j, sm in enumerate(m.submodels):
+        X, y = m._pairs(j, recs)
+        prod = m._product_mask(j)
+        lin = np.flatnonzero(~prod)
+        pidx = np.flatnonzero(prod)
+        one = np.ones((X.shape[0], 1))
+        order, _ = forward_select(np.column_stack([X[:, lin], one]), X[:, pidx], y, FROLS_MAX_TERMS)
+        opts = [(m.models_[j], m.lin_[j].copy())]
+        for t in range(1, len(order) + 1):
+            cols = np.concatenate([lin, pidx[order[:t]]])
+            A = np.column_stack([X[:, cols], one])
+            for ridge in FROLS_RIDGES:
+                if ridge is None:
+                    th = lstsq_scaled(A, y[:, None])[:, 0]
+                else:  # the product terms shrunk (the linear part at the backbone's numerical ridge)
+                    lam = np.full(A.shape[1], LINEAR_RIDGE)
+                    lam[len(lin):-1] = ridge
+                    th = _ridge_solve(A, y, lam)
+                v = np.zeros(X.shape[1] + 1)
+                v[0] = th[-1]
+                v[1:][cols] = th[:-1]
+                opts.append((m.models_[j], v))
+        options.append(opts)
+        terms.append([sm.regressors[i] for i in pidx[order]])
+    m.candidate_labels_ = ["none"] + [f"products:{t}" + ("" if r is None else f" ridge {r:g}")
+                                      for t in range(1, FROLS_MAX_TERMS + 1) for r in FROLS_RIDGES]
+    m.product_terms_ = terms
+    return options, terms
+
+
+def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=None, aux=None, lag_of=int, arx_keys=None,
+               train=True):
     from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
@@ -184,6 +250,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
     sd = np.nanstd(np.vstack(Ye), axis=0)
     sd[~(sd > 0)] = 1.0
 
+    def lag(k):
+        return lag_of(k[0]) if _is_product(k) else lag_of(k)
+
     def aux_of(m):
         return None if aux is None else [np.asarray(a, dtype=float) for a in aux(m)]
 
@@ -192,32 +261,51 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
         return m._records([Ue[r][a:b] for r, a, b in spec], [Ye[r][a:b] for r, a, b in spec],
                           None if A is None else [A[r][a:b] for r, a, b in spec])
 
-    # 1. per lag and fold: backbone and residual options on the fold's training records
-    fitted: dict = {}
-    for key in lags:
-        say(f"lag {key}: backbone + residual HNFN candidates in {K} folds")
+    def family(key, make, options_of, errors):
+        """The fold models of ``make()`` fitted on every fold's training records and their options
+        (``options_of(model, records)``), or None if a fold cannot be fitted (too few samples)."""
         models, options = [], []
         try:
             for f in fl:
-                m = factory(key)
+                m = make()
                 tr = pieces(m, f["train"])
                 m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], [a for _, _, a in tr])
                 models.append(m)
-                options.append(m.residual_options(tr))
-        except ValueError:  # too few samples for this many regressors
-            continue
+                options.append(options_of(m, tr))
+        except errors:
+            return None
         lg = _Lag(key, models, options)
         lg.n_opt = [min(len(o[j]) for o in options) for j in range(len(models[0].submodels))]
+        return lg
+
+    # 1. per lag and fold: backbone and residual options on the fold's training records; with
+    # ``products`` also the product family of the lag (the backbone plus forward-selected terms)
+    fitted: dict = {}
+    for key in lags:
+        say(f"lag {key}: backbone + residual HNFN candidates in {K} folds")
+        lg = family(key, lambda: factory(key), lambda m, tr: m.residual_options(tr), ValueError)
+        if lg is None:
+            continue
         fitted[key] = lg
+        if products is not None:
+            say(f"lag {key}: backbones with forward-selected product terms in {K} folds")
+            lg = family((key, PRODUCT_KEY), lambda: products(key), lambda m, tr: product_options(m, tr)[0],
+                        (ValueError, np.linalg.LinAlgError))
+            if lg is not None:
+                fitted[(key, PRODUCT_KEY)] = lg
     if not fitted:
         raise ValueError("blocked cross-validation: no lag could be fitted in every fold")
     # the common start of every held block: the first `start` samples measured, scored after them
-    start = max(lag_of(k) for k in fitted)
+    start = max(lag(k) for k in fitted)
     held = {key: [pieces(lg.models[i], f["held"]) for i, f in enumerate(fl)] for key, lg in fitted.items()}
 
     def apply(m, opts, combo):
         for j, i in enumerate(combo):
-            m.models_[j] = opts[j][i]
+            o = opts[j][i]
+            if isinstance(o, tuple):  # a product-family option: (residual HNFN, backbone)
+                m.models_[j], m.lin_[j] = o[0], o[1].copy()
+            else:
+                m.models_[j] = o
         m._pack()
 
     def evaluate(key, combo, trained=False):
@@ -261,8 +349,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
     # same CV score and the 1-SE rule toward the lower order (orders are nested)
     n_sub = len(next(iter(fitted.values())).models[0].submodels)
     zero = (0,) * n_sub
-    arx_rows = {k: summary(add(k, zero)) for k in fitted}
-    arx_ok = [k for k in fitted if (arx_keys is None or k in arx_keys) and np.all(np.isfinite(pool[(k, zero, False)]))]
+    plain = [k for k in fitted if not _is_product(k)]
+    arx_rows = {k: summary(add(k, zero)) for k in plain}
+    arx_ok = [k for k in plain if (arx_keys is None or k in arx_keys) and np.all(np.isfinite(pool[(k, zero, False)]))]
     if not arx_ok:
         raise ValueError("blocked cross-validation: no ARX order gave a finite free run on every held block")
     ref_key = min(_within_one_se({k: arx_rows[k][1] for k in arx_ok}), key=lambda k: (lag_of(k), arx_rows[k][0]))
@@ -273,7 +362,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
         """Never worse than the ARX reference by more than the tolerance, on every output in every fold."""
         return bool(np.all(np.isfinite(E)) and np.all(E <= ref_E * (1.0 + SELECTION_TOLERANCE) + 1e-15))
 
-    # 3. greedy per output from the pure backbone, at every lag
+    # 3. greedy per output from the pure backbone, at every lag (and in every product family)
     for key, lg in fitted.items():
         say(f"lag {key}: residual options scored on the held blocks")
         cur = zero
@@ -291,7 +380,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
     # 4. simulation-error training: (a) the best candidates as fitted and the best pure backbone
     #    after the short training; (b) every candidate of the search after the whole schedule,
     #    the best pure backbone first, then feed by feed, within the compute budget
-    trainable = {k for k, lg in fitted.items() if train and supports(lg.models[0])}  # (models with aux states: not trained)
+    # (models with aux states and the product families are not trained)
+    trainable = {k for k, lg in fitted.items() if train and supports(lg.models[0])}
     if trainable:
         ranked = sorted((k for k in pool if k[0] in trainable and np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
         top = ranked[:CV_TRAIN_TOP]
@@ -331,10 +421,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
     def n_params(key, combo):
         lg = fitted[key]
         m, opts = lg.models[-1], lg.options[-1]
-        n = sum(len(l) for l in m.lin_)
+        n = 0
         for j, i in enumerate(combo):
-            if i:
-                h = opts[j][i]
+            o = opts[j][i]
+            h, lin = o if isinstance(o, tuple) else (o, m.lin_[j])
+            n += int(np.count_nonzero(lin)) if _is_product(key) else len(lin)
+            if i and not isinstance(o, tuple):
                 n += h.weights_.size + h.centers_.size + h.sigmas_.size
         return int(n)
 
@@ -347,7 +439,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
         key, combo, trained = k
         lab = fitted[key].models[-1].candidate_labels_
         parts = ",".join(lab[i] if i < len(lab) else str(i) for i in combo)
-        return f"lag {key} [{parts}]" + _TRAINED_LABEL[trained]
+        name = f"lag {key[0]} products" if _is_product(key) else f"lag {key}"
+        return f"{name} [{parts}]" + _TRAINED_LABEL[trained]
 
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
                         "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
@@ -361,10 +454,10 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
         model = last_trained[chosen]
     if refit:  # the chosen structure refitted on the whole estimation record of every experiment
         say(f"lag {key}: the chosen structure refitted on the whole estimation record")
-        m = factory(key)
+        m = products(key[0]) if _is_product(key) else factory(key)
         recs = m._records(Ue, Ye, aux_of(m))
         m.fit(Ue, Ye, aux_of(m))
-        opts = m.residual_options(recs)
+        opts = product_options(m, recs)[0] if _is_product(key) else m.residual_options(recs)
         if all(i < len(o) for i, o in zip(combo, opts)):
             apply(m, opts, combo)
             if trained:
@@ -372,7 +465,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
             model = m
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
-    model.selected_ = {sm.output: ((i - 1) // nf if i else -1) for sm, i in zip(model.submodels, combo)}
+    prod_fam = _is_product(key)
+    model.selected_ = {sm.output: ((i - 1) // nf if i and not prod_fam else -1) for sm, i in zip(model.submodels, combo)}
     lab = model.candidate_labels_
     model.selection_ = {
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
@@ -383,6 +477,10 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
     }
+    if prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
+        nr = len(FROLS_RIDGES)
+        model.selection_["products"] = {sm.output: list(t[:(i - 1) // nr + 1 if i else 0])
+                                        for sm, t, i in zip(model.submodels, model.product_terms_, combo)}
     n_trained = sum(1 for k in pool if k[2] == SCHEDULE)
     n_ant = sum(1 for k in pool if k[2] == ANTECEDENT)
     if trained:
@@ -395,7 +493,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, aux=None, 
         model.sim_training_ = {"kept": [], "candidates_trained": n_trained, "candidates_trained_antecedents": n_ant}
     model.lags_tried_ = tried
     model.arx_reference_ = {"na": lag_of(ref_key), "nb": lag_of(ref_key), "lag": ref_key, "rule": "blocked cross-validation, 1-SE",
-                            "cv_nrmse": ref.tolist(), "cv_score_by_lag": {str(k): arx_rows[k][0] for k in fitted},
+                            "cv_nrmse": ref.tolist(), "cv_score_by_lag": {str(k): arx_rows[k][0] for k in plain},
                             "fitted_on": "estimation" if refit else "set1"}
     model.defer_gradient_ = False
     return model, tried
