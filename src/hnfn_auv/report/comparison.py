@@ -215,6 +215,30 @@ def comparison_readings(summary: Mapping[str, Any], goal: Mapping[str, Any], mis
     return out
 
 
+def hand_over_text(runs) -> str:
+    """One sentence on the supervisor's hand-overs to the PID fallback (control/supervisor.py), per
+    controller and condition where any happened, or "" when no run was supervised."""
+    sup = [r for r in runs if r.get("hand_overs") is not None]
+    if not sup:
+        return ""
+    count: dict = {}
+    for r in sup:
+        c = count.setdefault((r.get("controller"), r.get("condition")), [0, 0, 0])
+        c[0] += 1
+        c[1] += int(r["hand_overs"] > 0)
+        c[2] += int(r["hand_overs"])
+    hit = [f"{k} in {cond}: {n_with} of {n} runs ({n_ho} hand-overs)" for (k, cond), (n, n_with, n_ho) in sorted(count.items())
+           if n_with]
+    ctls = sorted({r.get("controller") for r in sup})
+    text = (f"The model-based controllers ({', '.join(ctls)}) fly under a supervisor that hands over to the PID "
+            "when their model leaves its trusted domain. ")
+    if not hit:
+        return text + f"It handed over in none of the {len(sup)} supervised runs."
+    quiet = len(sup) - sum(n for (k, cond), (n, n_with, _) in count.items() if n_with)
+    return (text + "Hand-overs: " + "; ".join(hit) + f"; none in the other {quiet} supervised runs. "
+            "Where they happened, the controller's numbers are largely the PID's.")
+
+
 def comparison_section(comp: Mapping[str, Any], st_dir: Path, cfg, paper_ratios: Mapping[str, float],
                        condition_text: Mapping[str, str], metrics, quick: bool = False) -> Section:
     """The comparison's report section (one call from the report builder)."""
@@ -241,6 +265,9 @@ def comparison_section(comp: Mapping[str, Any], st_dir: Path, cfg, paper_ratios:
         ],
         readings=comparison_readings(summary, comp.get("goal", {}), spec.get("missing", {})),
     )
+    hand = hand_over_text(comp.get("runs", []))
+    if hand:
+        sec.paragraphs.append(hand)
     sec.figures.append(Figure(ratio_figure(summary, paper_ratios),
                               "Pitch and yaw RMSE ratio to the PID per condition (95 % CI bars); stars: the paper's "
                               "claimed ratios on its own setup (8.1x pitch, 2.0x yaw)."))
