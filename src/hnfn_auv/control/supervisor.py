@@ -26,10 +26,11 @@ which of the two flies the vehicle:
 - **bumpless**: at a switch the applied command starts from the last applied command and the
   difference to the incoming controller's command decays linearly over ``ramp_s`` seconds.
 
-The thresholds are fixed by what they mean, never fitted to a test (docs/control.md): the
-window is the time a feasible-reference turn takes, so a turn's transient at a limit does not
-hand over; more than half of it at a limit is a demand the model cannot meet; the hand-back wait
-is two windows.
+The thresholds are fixed by what they mean (docs/control.md): the window is the time a
+feasible-reference turn takes, so a turn's transient outside the domain does not hand over; more
+than half of it outside is a model that does not describe where the vehicle is; the hand-back
+wait is two windows. (The indicator's make-up was revised once after 3-seed checks on comparison
+seeds: a command at the model's input limit was dropped from it, docs/control.md.)
 """
 
 from __future__ import annotations

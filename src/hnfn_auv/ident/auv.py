@@ -238,13 +238,11 @@ def arx_baseline(model: CoupledIdentifier, rec1, rec2):
     selection chose (``model.arx_reference_``), fitted by least squares on the same estimation
     records (each on its own) as the model's final fit; with the single hold-out (``physics``,
     ``fitted_on`` absent) on data set 1."""
-    from hnfn_auv.ident.arx import ARXModel
+    from hnfn_auv.ident.crossval import reference_arx
 
     r1 = list(rec1) if isinstance(rec1, (list, tuple)) else [rec1]
     r2 = list(rec2) if isinstance(rec2, (list, tuple)) else [rec2]
-    ref = model.arx_reference_
-    recs = r1 + r2 if ref.get("fitted_on") == "estimation" else r1
-    return ARXModel(int(ref["na"]), int(ref["nb"])).fit([r.nu_meas for r in recs], [r.tau for r in recs])
+    return reference_arx(model, [r.nu_meas for r in r1 + r2], [r.tau for r in r1 + r2], [r.nu_meas for r in r1], [r.tau for r in r1])
 
 
 def resolve_input_set_name(input_set):

@@ -68,7 +68,7 @@ import numpy as np
 from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
-__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "blocked_folds", "select_cv"]
+__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "blocked_folds", "select_cv", "reference_arx"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
@@ -133,6 +133,19 @@ def _train_antecedents(m, recs) -> None:
 
     st = train_schedule(m, recs, ANTECEDENT_STAGES, max_rows=SELECTION_ROWS, antecedents=True, free_run_rows=FREE_RUN_ROWS)
     m.sim_training_ = {"stages": list(m.sim_training_["stages"]) + st}
+
+
+def reference_arx(model, Y_est, U_est, Y_set1, U_set1):
+    """The ARX baseline of a model chosen by :func:`select_cv` (or the single hold-out): ARX(n, n)
+    of the orders in ``model.arx_reference_``, fitted by least squares on the records the model's
+    final fit used — the estimation records ``Y_est``/``U_est`` when it was refitted on them
+    (``fitted_on == "estimation"``), else the set-1 records ``Y_set1``/``U_set1`` (lists of
+    records, each on its own)."""
+    from hnfn_auv.ident.arx import ARXModel
+
+    ref = model.arx_reference_
+    on_all = ref.get("fitted_on") == "estimation"
+    return ARXModel(int(ref["na"]), int(ref["nb"])).fit(Y_est if on_all else Y_set1, U_est if on_all else U_set1)
 
 
 def _within_one_se(fold_scores: dict) -> list:

@@ -24,7 +24,7 @@ from hnfn_auv.ident.arx import ARXModel
 from hnfn_auv.ident.auv import BACKBONE_X_CLIP, BACKBONE_Y_CLIP, DEFAULT_HNFN, HNFN_CANDIDATES
 from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_CANDIDATES, CoupledIdentifier, SubModelSpec, lagged_regressors, physics_terms,
                                        select_lags)
-from hnfn_auv.ident.crossval import select_cv
+from hnfn_auv.ident.crossval import reference_arx, select_cv
 from hnfn_auv.ident.frols import product_pool
 from hnfn_auv.ident.logs import LogData, LogError, split_log
 from hnfn_auv.ident.metrics import (MODES, excitation_warnings, excursions, residual_correlations, rmse_per_channel,
@@ -217,12 +217,9 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
     if legacy or physics:
         say("linear ARX: least squares on set 1, orders chosen on set 2 (free run)")
         arx = ARXModel.select(Y1, U1, Y2, U2)
-    else:  # the ARX(n, n) the cross-validation chose (its reference), fitted on set 1 like the HNFN
-        say("linear ARX: least squares on set 1, orders chosen by the blocked cross-validation")
-        ref_arx = model.arx_reference_
-        on_all = ref_arx.get("fitted_on") == "estimation"  # the data the HNFN's final fit used
-        arx = ARXModel(ref_arx["na"], ref_arx["nb"]).fit([np.vstack([a, b]) for a, b in zip(Y1, Y2)] if on_all else Y1,
-                                                         [np.vstack([a, b]) for a, b in zip(U1, U2)] if on_all else U1)
+    else:  # the ARX(n, n) the cross-validation chose (its reference), fitted on the records the HNFN's final fit used
+        say("linear ARX: least squares on the HNFN's records, orders chosen by the blocked cross-validation")
+        arx = reference_arx(model, [np.vstack([a, b]) for a, b in zip(Y1, Y2)], [np.vstack([a, b]) for a, b in zip(U1, U2)], Y1, U1)
     t_arx = time.perf_counter() - t0
     names = ref.output_names
     metrics: dict = {"hnfn": {}, "arx": {}}

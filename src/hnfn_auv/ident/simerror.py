@@ -480,12 +480,9 @@ def train_schedule(model, recs, stages=TRAIN_STAGES, max_rows=None, antecedents:
     for w, it in stages:
         old_lin = [l.copy() for l in model.lin_]
         old = [(m.weights_, m.centers_, m.sigmas_) for m in model.models_]  # _write_back makes new arrays
-        if w is None and capped:
-            cost = train_simulation_error(model, recs, FREE_RUN_WINDOW, it, max_rows=free_run_rows, antecedents=antecedents,
-                                          anchor=anchor)
-        else:
-            cost = train_simulation_error(model, recs, w, it, max_rows=None if w is None else max_rows, antecedents=antecedents,
-                                          anchor=anchor)
+        # the free run on capped windows of a long record; ``max_rows`` thins the windows only
+        win, rows = (FREE_RUN_WINDOW, free_run_rows) if (w is None and capped) else (w, None if w is None else max_rows)
+        cost = train_simulation_error(model, recs, win, it, max_rows=rows, antecedents=antecedents, anchor=anchor)
         model._pack()
         clip1, ok1 = _guard(model, recs)
         kept = ok1 and (clip1 <= clip0 or not ok0)
