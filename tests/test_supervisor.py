@@ -137,3 +137,18 @@ def test_supervised_shipped_controllers_nominal_and_in_a_strong_current(context,
     # fhan tracker (branch c10mpc) the 2-DOF holds the path without one (cross-track 3.00 m against the PID's 2.56 m)
     assert st["hand_overs"] == 0 or st["switches"][0][0] <= 20.0, st["switches"]
     assert m["cross_track_rmse_m"] <= 1.5 * p["cross_track_rmse_m"], (m["cross_track_rmse_m"], p["cross_track_rmse_m"])
+
+
+
+def test_fallback_on_other_inputs_is_a_one_line_file_error(monkeypatch):
+    """A controller file whose supervisor fallback drives other inputs is refused naming the file and the field."""
+    import hnfn_auv.control.base as base
+    from hnfn_auv.control.base import ControllerFileError
+    from hnfn_auv.control.supervisor import supervise
+
+    primary = SimpleNamespace(settings=SimpleNamespace(supervisor=SupervisorSettings(fallback="other-pid")),
+                              output_names=("X", "M", "N"), dt=0.1, name="hnfn_mpc")
+    monkeypatch.setattr(base, "load_controller", lambda name, ctx: SimpleNamespace(output_names=("prop", "stern", "rudder")))
+    with pytest.raises(ControllerFileError, match=r"^mpc\.toml: field 'supervisor\.fallback' \('other-pid'\): supervisor: the "
+                       r"fallback drives \('prop', 'stern', 'rudder'\)"):
+        supervise(primary, None, source="mpc.toml")

@@ -193,4 +193,8 @@ def supervise(controller, context, fallback=None, source: str = "<config>"):
             fallback = load_controller(name, context)
         except (FileNotFoundError, OSError) as exc:
             raise ControllerFileError(f"{source}: field 'supervisor.fallback': {exc}") from None
+        try:
+            return Supervised(controller, fallback, s, getattr(controller, "name", None))
+        except ValueError as exc:  # the file's fallback drives other inputs: name the file and the field
+            raise ControllerFileError(f"{source}: field 'supervisor.fallback' ({s.fallback!r}): {exc}") from None
     return Supervised(controller, fallback, s, getattr(controller, "name", None))
