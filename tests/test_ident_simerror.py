@@ -291,14 +291,14 @@ def test_antecedent_variant_competes_in_the_cv_and_is_never_worse_than_without(m
     top = C.CV_ANT_TOP
     m1, t1 = run(top)
     m0, t0 = run(0)
-    ant = [k for k in t1 if k.endswith("+antecedents")]
-    assert 1 <= len(ant) <= top and not any(k.endswith("+antecedents") for k in t0)
+    ant = [k for k in t1 if "+antecedents" in k]  # the variants and their continued forms (crossval.CONTINUED)
+    assert 1 <= len([k for k in ant if k.endswith("+antecedents")]) <= top and not any("+antecedents" in k for k in t0)
     assert set(t1) - set(ant) == set(t0)
     for k in t0:
         assert t1[k]["fold_scores"] == t0[k]["fold_scores"], k
     s1, s0 = m1.selection_["cv_score_chosen"], m0.selection_["cv_score_chosen"]
     assert s1 <= s0
-    if m1.selection_["chosen"].endswith("+antecedents"):
+    if "+antecedents" in m1.selection_["chosen"]:
         assert s1 < s0 and m1.sim_training_["kept"][-1]["antecedents"]
     else:
         assert s1 == s0 and m1.selection_["chosen"] == m0.selection_["chosen"]

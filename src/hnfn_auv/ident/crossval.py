@@ -79,6 +79,14 @@ ANTECEDENT = 3
 CV_ANT_TOP = 2           # candidates with a residual that also compete after the antecedent stages (the best by CV score after the schedule, admissible first) [choice: speed budget]
 _TRAINED_LABEL = {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error",
                   ANTECEDENT: " +simulation-error +antecedents"}
+# every candidate with a residual also competes *continued* beyond its training range: the same
+# fold models (as fitted or as trained), with the residual HNFN's tangent plane at the edge of the
+# range instead of its flat value there (``CoupledIdentifier.x_extrap``, ``kernels.edge_distance``);
+# kind CONTINUED + t is kind t continued [choice: which is right beyond the data is an empirical
+# question the held blocks answer where they leave their training folds' range (their edges do);
+# where no held block leaves it the scores tie and the clipped model is kept]
+CONTINUED = 10
+_TRAINED_LABEL.update({CONTINUED + t: lab + " +continued" for t, lab in list(_TRAINED_LABEL.items())})
 # simulation-error training in the selection: at most this many training-record rows × sub-models,
 # summed over the folds and the trained candidates (the best pure backbone is always trained)
 # [choice: a compute budget, the same for every data set; a one-output record of a few thousand
@@ -329,7 +337,13 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         for i in range(K):
             m = lg.models[i]
             apply(m, lg.options[i], combo)
-            if trained == ANTECEDENT:  # continues from the candidate's schedule-trained fold model
+            if trained and trained >= CONTINUED:  # the fold models of kind trained − CONTINUED, continued
+                base = trained - CONTINUED
+                m = copy.deepcopy(fold_models[(key, combo, base)][i] if base else m)
+                m.x_extrap = True
+                m._pack()
+                out.append(m)
+            elif trained == ANTECEDENT:  # continues from the candidate's schedule-trained fold model
                 m = copy.deepcopy(fold_models[(key, combo, SCHEDULE)][i])
                 _train_antecedents(m, pieces(m, fl[i]["train"]))
                 out.append(m)
@@ -346,7 +360,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     pool: dict = {}  # (key, combo, trained) -> E
     last_trained: dict = {}  # (key, combo, training) -> the trained model of the last fold
-    fold_models: dict = {}  # (key, combo, SCHEDULE) -> the schedule-trained model of every fold
+    fold_models: dict = {}  # (key, combo, training) -> the trained model of every fold
 
     def add(key, combo, trained=False):
         if (key, combo, trained) not in pool:
@@ -354,7 +368,6 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             pool[(key, combo, trained)] = E
             if trained:
                 last_trained[(key, combo, trained)] = ms[-1]
-            if trained == SCHEDULE:
                 fold_models[(key, combo, trained)] = ms
         return pool[(key, combo, trained)]
 
@@ -429,6 +442,10 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         for key, combo, _ in with_res[:CV_ANT_TOP]:
             say(f"lag {key}: simulation-error training of the antecedents in every fold")
             add(key, combo, ANTECEDENT)
+    # (d) every candidate with a residual, continued beyond its training range (no refit, no training)
+    #     (the keys that are trained: the log identifier's; the six sub-models with aux states keep the clip)
+    for key, combo, trained in [k for k in pool if k[0] in trainable and k[1] != zero and np.isfinite(summary(pool[k])[0])]:
+        add(key, combo, CONTINUED + (trained or 0))
 
     # 5. choice: the admissible candidate with the lowest CV score
     def n_params(key, combo):
@@ -445,7 +462,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     rows = {k: summary(E) for k, E in pool.items()}
     ok = [k for k in pool if admissible(pool[k])]
-    b = min(ok, key=lambda k: rows[k][0])
+    b = min(ok, key=lambda k: (rows[k][0], k[2] >= CONTINUED))  # a tie keeps the clipped model
     chosen = b
 
     def label(k):
@@ -460,11 +477,13 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     # 6. the chosen structure: the last fold's model (fit on set 1), or refitted on sets 1 + 2
     key, combo, trained = chosen
+    continued = bool(trained) and trained >= CONTINUED
     lg = fitted[key]
     model = lg.models[-1]
     apply(model, lg.options[-1], combo)
     if trained:
         model = last_trained[chosen]
+    trained = trained - CONTINUED if continued else trained
     if refit:  # the chosen structure refitted on the whole estimation record of every experiment
         say(f"lag {key}: the chosen structure refitted on the whole estimation record")
         m = products(key[0]) if _is_product(key) else factory(key)
@@ -475,6 +494,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             apply(m, opts, combo)
             if trained:
                 _train(m, recs, trained)
+            if continued:
+                m.x_extrap = True
+                m._pack()
             model = m
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
@@ -485,7 +507,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
         "fold_blocks": [{"train": f["train"], "held": f["held"]} for f in fl],
         "best": label(b), "chosen": label(chosen), "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
-        "residual": {sm.output: (lab[i] if i else "none") + _TRAINED_LABEL[trained]
+        "residual": {sm.output: (lab[i] if i else "none") + _TRAINED_LABEL[chosen[2]]
                      for sm, i in zip(model.submodels, combo)},
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),

@@ -102,7 +102,7 @@ class CoupledIdentifier:
     def __init__(self, input_names: Sequence[str], output_names: Sequence[str], submodels: Sequence[SubModelSpec], dt: float,
                  aux: Mapping[str, str] | None = None, hnfn: Mapping | None = None, hnfn_per_output: Mapping[str, Mapping] | None = None,
                  guarded: bool = True, margin: float = 0.5, pairs_only: bool = True, x_clip: float = 1.5, hnfn_candidates: Sequence[Mapping] | None = None,
-                 backbone: bool = False, y_clip: float | None = None):
+                 backbone: bool = False, y_clip: float | None = None, x_extrap: bool = False):
         self.input_names = tuple(input_names)
         self.output_names = tuple(output_names)
         self.aux = dict(aux or {})
@@ -112,6 +112,9 @@ class CoupledIdentifier:
         self.guarded = bool(guarded)
         self.margin = float(margin)
         self.x_clip = float(x_clip)
+        # beyond the clip range the residual HNFN is flat (False) or continued to first order
+        # (True: its tangent plane at the edge, ``kernels.edge_distance``)
+        self.x_extrap = bool(x_extrap)
         self.pairs_only = bool(pairs_only)
         self.hnfn_candidates = [dict(c) for c in (hnfn_candidates or [])]
         self.backbone = bool(backbone)
@@ -660,7 +663,7 @@ class CoupledIdentifier:
         """Flatten the sub-models into the arrays the kernels read."""
         n_sub = len(self.submodels)
         SI = np.zeros((n_sub, K.SI_COLUMNS), dtype=np.int64)
-        SF = np.zeros((n_sub, 10))
+        SF = np.zeros((n_sub, K.SF_COLUMNS))
         lins = self.lin_ if self.lin_ is not None else [np.zeros(len(sm.regressors) + 1) for sm in self.submodels]
         RI, RF, cs, ss, ws = [], [], [], [], []
         ro = co = wo = 0
@@ -674,7 +677,7 @@ class CoupledIdentifier:
             SI[j] = [self.output_names.index(sm.output), N, R, int(sm.increment), ro, co, wo, nh]
             lin = np.asarray(lins[j], dtype=float).ravel()
             SF[j] = [float(m.eps), float(m.frequency), float(m.y_offset_), float(m.y_scale_), sm.eta_w, sm.eta_c, sm.eta_s, self.x_clip,
-                     lin[0], self.y_clip]
+                     lin[0], self.y_clip, float(self.x_extrap)]
             # the HNFN's scaling, then the product terms' ranges (they enter the backbone only)
             # (regressors outside the premises that enter the backbone only are not normalised: 0, 1)
             n_lin_only = N - nh - self.prod_range_[j].shape[0]
@@ -838,6 +841,7 @@ class CoupledIdentifier:
             "margin": self.margin,
             "x_clip": self.x_clip,
             "y_clip": self.y_clip,
+            **({"x_extrap": True} if self.x_extrap else {}),
             "backbone": self.backbone,
             "pairs_only": self.pairs_only,
             "hnfn_candidates": [_jsonable_kwargs(c) for c in self.hnfn_candidates],
@@ -866,7 +870,7 @@ class CoupledIdentifier:
             obj = cls(d["input_names"], d["output_names"], subs, d["dt"], aux=d.get("aux"), hnfn=d.get("hnfn"),
                       hnfn_per_output=d.get("hnfn_per_output"), guarded=d.get("guarded", True), margin=d.get("margin", 0.5), pairs_only=d.get("pairs_only", True),
                       x_clip=d.get("x_clip", 1.5), hnfn_candidates=d.get("hnfn_candidates"), backbone=d.get("backbone", False),
-                      y_clip=d.get("y_clip"))
+                      y_clip=d.get("y_clip"), x_extrap=bool(d.get("x_extrap", False)))
             obj.models_ = [HNFNRegressor.from_dict(s["model"], source=f"{source}: sub-model {s['output']!r}") for s in d["submodels"]]
             obj.lin_ = []
             for s, sm in zip(d["submodels"], subs):
@@ -1202,7 +1206,7 @@ class OnlineIdentifier:
         off_SI = 16
         off_RI = off_SI + K.SI_COLUMNS * n_sub
         off_aux = off_RI + 3 * n_reg
-        off_SF, off_RF = 0, 10 * n_sub
+        off_SF, off_RF = 0, K.SF_COLUMNS * n_sub
         off_cf = off_RF + 3 * n_reg
         off_sf = off_cf + len_cf
         off_wf = off_sf + len_cf
@@ -1226,7 +1230,7 @@ class OnlineIdentifier:
         m, PB = self.model, self._PB
         n_sub, n_reg = int(self._IB[0]), int(self._IB[1])
         off_SF, off_RF, off_cf, off_sf, off_wf = (int(v) for v in self._IB[10:15])
-        m._SF = PB[off_SF:off_RF].reshape(n_sub, 10)
+        m._SF = PB[off_SF:off_RF].reshape(n_sub, K.SF_COLUMNS)
         m._RF = PB[off_RF:off_cf].reshape(n_reg, 3)
         m._cf = PB[off_cf:off_sf]
         m._sf = PB[off_sf:off_wf]

@@ -13,10 +13,14 @@ Flat layout (all C-contiguous)
                            regressor offset, c/σ offset, W offset, n_hnfn: how many of the first
                            regressors the HNFN reads (its premises); the others (product terms,
                            regressors outside the premises) enter the linear backbone only]
-``SF (n_sub, 10) float64`` [eps, freq, y_offset, y_scale, eta_w, eta_c, eta_sigma, x_clip, lin0, y_clip]
+``SF (n_sub, 11) float64`` [eps, freq, y_offset, y_scale, eta_w, eta_c, eta_sigma, x_clip, lin0, y_clip, x_extrap]
                           x_clip > 0 limits every normalised regressor of the HNFN to [−x_clip, x_clip],
                           so a model fed its own predictions never evaluates its expansion far outside
-                          the domain it was trained on [choice]; y_clip > 0 keeps every prediction
+                          the domain it was trained on [choice]; beyond it the residual is flat (its
+                          value at the clip), or with x_extrap = 1 continued to first order:
+                          HNFN(x_c) + ∇HNFN(x_c)·(x − x_c), x_c the clipped regressors (the tangent
+                          plane at the edge; the expansion's sin/cos terms are never evaluated outside
+                          the range, ``edge_distance``); y_clip > 0 keeps every prediction
                           inside ±y_clip (normalised) of its own fed-back regressor's training range
                           (if it has one), a divergence guard; 0 disables each.
 ``RI (n_reg, 3) int64``   [kind (0 input, 1 output, 2 auxiliary, 3 product ỹ_a ỹ_b, 4 |ỹ_a| ỹ_b), index, lag
@@ -51,9 +55,10 @@ from hnfn_auv.hnfn.kernels import _bp_update_ws, _input_gradient_ws, forward_cor
 # composition by other kernels but are not public API: :class:`hnfn_auv.ident.identifier.CoupledIdentifier`
 # is the named structure around them.
 __all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "KIND_UU_PRODUCT", "KIND_ABS_UU_PRODUCT",
-           "KIND_YU_PRODUCT", "SI_COLUMNS"]
+           "KIND_YU_PRODUCT", "SI_COLUMNS", "SF_COLUMNS"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
+SF_COLUMNS = 11  # columns of SF (layout above)
 
 KIND_INPUT = 0
 KIND_OUTPUT = 1
@@ -180,13 +185,52 @@ def clip_prediction(SI, SF, RI, RF, j, p):
 
 
 @njit(cache=True)
+def edge_distance(SF, RF, j, ro, N, x, raw, inside, d):
+    """The first-order continuation of sub-model j's residual beyond its clip range: d[:N] = how
+    far (normalised) each HNFN regressor lies beyond ±x_clip (x_raw − x_c; 0 inside). Returns
+    whether the continuation acts (SF[j, 10] set, the model clips, and some regressor is beyond)."""
+    if SF[j, 10] == 0.0 or SF[j, 7] <= 0.0:
+        return False
+    beyond = False
+    for q in range(N):
+        d[q] = 0.0
+        if inside[q] == 0.0:
+            d[q] = (raw[q] - RF[ro + q, 0]) / RF[ro + q, 1] - x[q]
+            beyond = True
+    return beyond
+
+
+@njit(cache=True)
+def edge_curvature(x, c, s, W, R, eps, freq, d, N, xs, gp, gm, phi, dphi, L, F, Fn, yj, hd):
+    """hd[:N] = Σ_i d_i ∂²HNFN/∂x_i∂x_q at x (the clipped regressors), by a central difference of
+    the analytic input gradient along d (step 1e-4 / max|d|; truncation O(step²)): the part of
+    the continuation's input derivative that comes from the regressors inside the range."""
+    dm = 0.0
+    for q in range(N):
+        dm = max(dm, abs(d[q]))
+    if dm == 0.0:
+        for q in range(N):
+            hd[q] = 0.0
+        return
+    t = 1e-4 / dm
+    for q in range(N):
+        xs[q] = x[q] + t * d[q]
+    _input_gradient_ws(xs[:N], c, s, W, R, eps, freq, gp[:N], phi, dphi, L, F, Fn, yj)
+    for q in range(N):
+        xs[q] = x[q] - t * d[q]
+    _input_gradient_ws(xs[:N], c, s, W, R, eps, freq, gm[:N], phi, dphi, L, F, Fn, yj)
+    for q in range(N):
+        hd[q] = (gp[q] - gm[q]) / (2.0 * t)
+
+
+@njit(cache=True)
 def workspace_size(SI, Nmax):
     """Length of the flat workspace :func:`coupled_step` needs (``Nmax`` = the widest sub-model)."""
     Rmax = 1
     for j in range(SI.shape[0]):
         if SI[j, 2] > Rmax:
             Rmax = SI[j, 2]
-    return 8 * Nmax + 7 * Nmax * Rmax + 3 * Rmax
+    return 13 * Nmax + 7 * Nmax * Rmax + 3 * Rmax
 
 
 @njit(cache=True)
@@ -244,6 +288,16 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
     inside_w = wsp[o:o + Nmax]  # 1.0 where the regressor is inside the clip range (else the HNFN is flat in it)
     o += Nmax
     raw_w = wsp[o:o + Nmax]
+    o += Nmax
+    d_w = wsp[o:o + Nmax]  # the continuation: distances beyond the clip range, curvature, scratch
+    o += Nmax
+    hd_w = wsp[o:o + Nmax]
+    o += Nmax
+    xs_w = wsp[o:o + Nmax]
+    o += Nmax
+    gp_w = wsp[o:o + Nmax]
+    o += Nmax
+    gm_w = wsp[o:o + Nmax]
     if adapt and has_prev:
         for j in range(n_sub):
             o = SI[j, 0]
@@ -320,15 +374,24 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
             if wf[m] != 0.0:
                 nonzero = True
                 break
+        ext = nonzero and edge_distance(SF, RF, j, ro, N, x, raw_w, inside, d_w)
         if not nonzero:
             yn = 0.0
-        elif direct:
+        elif direct or ext:
             gx = gx_w[:N]
             yn = _input_gradient_ws(x, c, s, W, R, SF[j, 0], SF[j, 1], gx, phi_w[:M], gc_w[:N].reshape((1, N)),
                                     L_w[:R * N].reshape((R, N)), F_w[:R], Fn_w[:R], yj_w[:R])
-            for q in range(N):
-                if RI[ro + q, 0] == 0 and RI[ro + q, 2] == 0:
-                    sens[o, RI[ro + q, 1]] += SF[j, 3] * inside[q] * gx[q] / RF[ro + q, 1]
+            if ext:  # the tangent plane at the edge: HNFN(x_c) + ∇HNFN(x_c)·(x − x_c)
+                for q in range(N):
+                    yn += gx[q] * d_w[q]
+            if direct:
+                if ext:  # d/dx_q of the tangent plane: ∇HNFN(x_c)_q, plus Σ_i d_i ∂²HNFN/∂x_i∂x_q for q inside
+                    edge_curvature(x, c, s, W, R, SF[j, 0], SF[j, 1], d_w, N, xs_w, gp_w, gm_w, phi_w[:M],
+                                   gc_w[:N].reshape((1, N)), L_w[:R * N].reshape((R, N)), F_w[:R], Fn_w[:R], yj_w[:R], hd_w)
+                for q in range(N):
+                    if RI[ro + q, 0] == 0 and RI[ro + q, 2] == 0:
+                        dq = gx[q] + inside[q] * hd_w[q] if ext else inside[q] * gx[q]
+                        sens[o, RI[ro + q, 1]] += SF[j, 3] * dq / RF[ro + q, 1]
         else:
             yn, S_ = forward_core_r(x, c, s, W, R, SF[j, 0], SF[j, 1], phi_w[:M], F_w[:R], Fn_w[:R], yj_w[:R])
         b = hy[0, o] if SI[j, 3] == 1 else 0.0
@@ -396,7 +459,7 @@ def packed_step(IB, PB, SB, u_k, y_meas, a_meas, flags, margin, dt):
     SI = IB[IB[7]:IB[7] + 8 * n_sub].reshape((n_sub, 8))
     RI = IB[IB[8]:IB[8] + 3 * n_reg].reshape((n_reg, 3))
     aux_src = IB[IB[9]:IB[9] + n_aux]
-    SF = PB[IB[10]:IB[10] + 10 * n_sub].reshape((n_sub, 10))
+    SF = PB[IB[10]:IB[10] + SF_COLUMNS * n_sub].reshape((n_sub, SF_COLUMNS))
     RF = PB[IB[11]:IB[11] + 3 * n_reg].reshape((n_reg, 3))
     cf = PB[IB[12]:IB[12] + IB[15]]
     sf = PB[IB[13]:IB[13] + IB[15]]

@@ -31,8 +31,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from hnfn_auv.hnfn.kernels import forward_details_r, output_gradients_ws
-from hnfn_auv.ident.kernels import clip_prediction, sub_hnfn, sub_regressors
+from hnfn_auv.hnfn.kernels import _input_gradient_ws, forward_details_r, output_gradients_ws
+from hnfn_auv.ident.kernels import clip_prediction, edge_distance, sub_hnfn, sub_regressors
 
 __all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_error", "train_schedule", "supports", "LM_ITERATIONS",
            "TRAIN_STAGES", "ANTECEDENT_STAGES", "FREE_RUN_ROWS", "FREE_RUN_WINDOW", "SIGMA_MIN"]
@@ -69,10 +69,12 @@ FREE_RUN_WINDOW = 2000
 
 
 @njit(cache=True)
-def _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dphi, Lw, Fw, Fnw, yjw, inside, raw):
+def _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dphi, Lw, Fw, Fnw, yjw, inside, raw, dvec):
     """Prediction of sub-model j from the histories (as ``coupled_step`` step 3); with ``want``
     the HNFN's dŷ/dW (gW) and dŷ/dx (gx) too. ``inside[q]`` = 0.0 where x_q was clipped (the
-    regressors and the prediction guard are :mod:`hnfn_auv.ident.kernels`' own).
+    regressors, the continuation beyond the range and the prediction guard are
+    :mod:`hnfn_auv.ident.kernels`' own; the Jacobian (``want``) is that of the clipped model,
+    which is why a continued model is not trained, ``train_simulation_error``).
     Returns (prediction, y-clip acted, HNFN active, the HNFN's normalised output); the
     normalised firing strengths and rule outputs stay in ``Fnw``, ``yjw``."""
     o = SI[j, 0]
@@ -87,7 +89,13 @@ def _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dp
             nonzero = True
             break
     yn = 0.0
-    if nonzero:
+    ext = nonzero and not want and edge_distance(SF, RF, j, SI[j, 4], N, x, raw, inside, dvec)
+    if ext:  # the tangent plane at the edge of the range: HNFN(x_c) + ∇HNFN(x_c)·(x − x_c)
+        yn = _input_gradient_ws(x[:N], c, s, W, R, SF[j, 0], SF[j, 1], gx[:N], phi[:M], dphi[:M, :N], Lw[:R, :N], Fw[:R],
+                                Fnw[:R], yjw[:R])
+        for q in range(N):
+            yn += gx[q] * dvec[q]
+    elif nonzero:
         if want:
             yn = output_gradients_ws(x[:N], c, s, W, R, SF[j, 0], SF[j, 1], gW[:M, :R], gx[:N], phi[:M], dphi[:M, :N],
                                      Lw[:R, :N], Fw[:R], Fnw[:R], yjw[:R])
@@ -133,6 +141,7 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
     yjw = np.empty(Rmax)
     inside = np.ones(Nmax)
     raw = np.empty(Nmax)
+    dvec = np.zeros(Nmax)
     pred = np.empty(ny)
     jac = J.shape[1] > 0
     ptot = J.shape[1]
@@ -165,7 +174,7 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
             for j in range(n_sub):
                 want = jac and npar[j] > 0
                 p, acted, active, yn_j = _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dphi,
-                                                Lw, Fw, Fnw, yjw, inside, raw)
+                                                Lw, Fw, Fnw, yjw, inside, raw, dvec)
                 if acted:
                     count += 1
                 if want:
@@ -372,6 +381,9 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
     inputs live."""
     if not supports(model):
         raise ValueError("simulation-error training: only input and output regressors are supported (no aux states)")
+    if getattr(model, "x_extrap", False):
+        raise ValueError("simulation-error training: the model continues its residual beyond the training range "
+                         "(x_extrap); it is trained clipped and continued afterwards")
     pb = _Problem(model, recs, window, range(len(model.submodels)) if subs is None else subs, max_rows, antecedents)
     subs = [j for j in pb.subs if pb.mask[j].sum() >= pb.npar[j] + 10]
     if not pb.plans or not subs:
