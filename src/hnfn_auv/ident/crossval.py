@@ -86,6 +86,7 @@ _TRAINED_LABEL = {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulat
 # question the held blocks answer where they leave their training folds' range (their edges do);
 # where no held block leaves it the scores tie and the clipped model is kept]
 CONTINUED = 10
+CV_CONTINUED = True      # offer the continued forms (False: every residual flat beyond its range, as before 2026-12-16, 16 UTC)
 _TRAINED_LABEL.update({CONTINUED + t: lab + " +continued" for t, lab in list(_TRAINED_LABEL.items())})
 # simulation-error training in the selection: at most this many training-record rows × sub-models,
 # summed over the folds and the trained candidates (the best pure backbone is always trained)
@@ -444,7 +445,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             add(key, combo, ANTECEDENT)
     # (d) every candidate with a residual, continued beyond its training range (no refit, no training)
     #     (the keys that are trained: the log identifier's; the six sub-models with aux states keep the clip)
-    for key, combo, trained in [k for k in pool if k[0] in trainable and k[1] != zero and np.isfinite(summary(pool[k])[0])]:
+    for key, combo, trained in [k for k in pool if CV_CONTINUED and k[0] in trainable and k[1] != zero
+                                and np.isfinite(summary(pool[k])[0])]:
         add(key, combo, CONTINUED + (trained or 0))
 
     # 5. choice: the admissible candidate with the lowest CV score
