@@ -153,7 +153,10 @@ def test_lockstep_two_processes_equal_run_closed_loop_bitwise(tmp_path):
     dpos = np.max(np.abs(plain.columns["x"] - got["x"].to_numpy()))
     assert 0 < dpos < 1e-4
     link = json.loads((tmp_path / "plant" / "link.json").read_text())
-    assert link["link"]["rejected"] == {} and link["steps"] == sc.n_steps and link["resends"] == 0
+    # a resend is timing, not loss: on a loaded machine the client may take longer than the plant's
+    # 0.25 s resend delay; the answer to a resent ODOMETRY is the cached command, so the trajectory
+    # above is bitwise the same either way. What loopback must never do is lose or reject a message.
+    assert link["link"]["rejected"] == {} and link["steps"] == sc.n_steps
     assert link["link"]["peer"]["sequence"]["lost"] == 0
     cl = json.loads((tmp_path / "client" / "client.json").read_text())
     assert cl["answered"] == sc.n_steps and cl["link"]["sequence"]["lost"] == 0
