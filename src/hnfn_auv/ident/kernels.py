@@ -289,15 +289,9 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
     o += Nmax
     raw_w = wsp[o:o + Nmax]
     o += Nmax
-    d_w = wsp[o:o + Nmax]  # the continuation: distances beyond the clip range, curvature, scratch
-    o += Nmax
-    hd_w = wsp[o:o + Nmax]
-    o += Nmax
-    xs_w = wsp[o:o + Nmax]
-    o += Nmax
-    gp_w = wsp[o:o + Nmax]
-    o += Nmax
-    gm_w = wsp[o:o + Nmax]
+    # the continuation beyond the clip range: distances, curvature term, scratch (``edge_curvature``)
+    ext_w = wsp[o:o + 5 * Nmax].reshape((5, Nmax))
+    d_w, hd_w, xs_w, gp_w, gm_w = ext_w[0], ext_w[1], ext_w[2], ext_w[3], ext_w[4]
     if adapt and has_prev:
         for j in range(n_sub):
             o = SI[j, 0]
