@@ -143,3 +143,32 @@ def test_continued_forms_compete_in_the_cv_and_never_change_the_others(monkeypat
         assert s1 < s0 and t1[ch]["cv_score"] < t1[base[ch]]["cv_score"]
     else:
         assert s1 == s0 and ch == m0.selection_["chosen"]
+    # a continued form that fails the stability guard is never chosen: the choice is then the one
+    # without the offer, and the forms the rule looked at are marked unstable
+    monkeypatch.setattr(C, "_continuation_kept", lambda cont, flat, recs: False)
+    m2, t2 = run(True)
+    assert not m2.x_extrap and m2.selection_["chosen"] == m0.selection_["chosen"]
+    assert m2.selection_["cv_score_chosen"] == s0
+    flagged = [k for k, r in t2.items() if r.get("unstable")]
+    assert all(k.endswith("+continued") and not t2[k]["admissible"] for k in flagged)
+    assert bool(flagged) == any(t1[k]["admissible"] and t1[k]["cv_score"] < s0 for k in cont)
+
+
+def test_the_stability_guard_of_a_continuation(model):
+    """``_continuation_kept`` compares the free runs' prediction-guard counts: with the guard at
+    half a range beyond the output's training range and an input 2.5× the estimation range, the
+    continued model is held less often than the clipped one here, so it is kept; a model held more
+    often than its reference (the roles swapped) is rejected."""
+    from hnfn_auv.ident import crossval as C
+
+    rng = np.random.default_rng(7)
+    u, y = _system(300, rng)
+    big = [(2.5 * u, y, np.zeros((u.shape[0], 0)))]
+    flat, cont = model.copy(), _continued(model)
+    for m in (flat, cont):
+        m.y_clip = 0.5
+        m._pack()
+    n_flat, n_cont = S.free_run_clip_count(flat, big), S.free_run_clip_count(cont, big)
+    assert n_cont < n_flat
+    assert C._continuation_kept(cont, flat, big)
+    assert not C._continuation_kept(flat, cont, big)

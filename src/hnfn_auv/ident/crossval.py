@@ -144,6 +144,16 @@ def _train_antecedents(m, recs) -> None:
     m.sim_training_ = {"stages": list(m.sim_training_["stages"]) + st}
 
 
+def _continuation_kept(cont, flat, recs) -> bool:
+    """The stability guard of a continued model (``simerror._guard``): its free run over ``recs``
+    stays finite and is held by the prediction guard no more often than the clipped ``flat``'s."""
+    from hnfn_auv.ident.simerror import _guard
+
+    c1, ok1 = _guard(cont, recs)
+    c0, ok0 = _guard(flat, recs)
+    return ok1 and (c1 <= c0 or not ok0)
+
+
 def reference_arx(model, Y_est, U_est, Y_set1, U_set1):
     """The ARX baseline of a model chosen by :func:`select_cv` (or the single hold-out): ARX(n, n)
     of the orders in ``model.arx_reference_``, fitted by least squares on the records the model's
@@ -464,7 +474,27 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     rows = {k: summary(E) for k, E in pool.items()}
     ok = [k for k in pool if admissible(pool[k])]
-    b = min(ok, key=lambda k: (rows[k][0], k[2] >= CONTINUED))  # a tie keeps the clipped model
+    unstable = []
+
+    def stable(k):
+        """A continued form passes the stability guard: in every fold its free run over the fold's
+        training records stays finite and is held by the prediction guard no more often than its
+        clipped form's (checked only for the forms that would be chosen: the cost of the free runs)."""
+        if not (k[2] and k[2] >= CONTINUED):
+            return True
+        for i, m in enumerate(fold_models[k]):
+            tr = pieces(m, fl[i]["train"])
+            flat = copy.deepcopy(m)
+            flat.x_extrap = False
+            flat._pack()
+            if not _continuation_kept(m, flat, tr):
+                unstable.append(k)
+                return False
+        return True
+
+    # the lowest CV score (a tie keeps the clipped model), continued forms held to the stability guard
+    b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], bool(k[2]) and k[2] >= CONTINUED)) if stable(k))
+    ok = [k for k in ok if k not in unstable]
     chosen = b
 
     def label(k):
@@ -475,7 +505,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         return f"{name} [{parts}]" + _TRAINED_LABEL[trained]
 
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
-                        "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1])} for k in pool}
+                        "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1]),
+                        **({"unstable": True} if k in unstable else {})} for k in pool}
 
     # 6. the chosen structure: the last fold's model (fit on set 1), or refitted on sets 1 + 2
     key, combo, trained = chosen
@@ -486,6 +517,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     if trained:
         model = last_trained[chosen]
     trained = trained - CONTINUED if continued else trained
+    refit_flat = False  # the chosen continued form failed the stability guard at the final refit
     if refit:  # the chosen structure refitted on the whole estimation record of every experiment
         say(f"lag {key}: the chosen structure refitted on the whole estimation record")
         m = products(key[0]) if _is_product(key) else factory(key)
@@ -496,9 +528,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             apply(m, opts, combo)
             if trained:
                 _train(m, recs, trained)
-            if continued:
+            if continued:  # kept only under the stability guard on the estimation records (else the clipped model)
+                flat = copy.deepcopy(m)
                 m.x_extrap = True
                 m._pack()
+                if not _continuation_kept(m, flat, recs):
+                    m, refit_flat = flat, True
             model = m
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
@@ -513,6 +548,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                      for sm, i in zip(model.submodels, combo)},
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
+        **({"continuation": "rejected by the stability guard at the final refit: the residual is clipped"} if refit_flat else {}),
     }
     if prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
         nr = len(FROLS_RIDGES)
