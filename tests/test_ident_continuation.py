@@ -172,3 +172,36 @@ def test_the_stability_guard_of_a_continuation(model):
     assert n_cont < n_flat
     assert C._continuation_kept(cont, flat, big)
     assert not C._continuation_kept(flat, cont, big)
+
+
+def test_parameter_jacobian_of_a_continued_model_beyond_the_range(model):
+    """``OnlineIdentifier.parameter_jacobian`` of a continued model with its input beyond the range
+    (the tangent plane's parameter derivative) against central finite differences of the prediction."""
+    c = _continued(model)
+    ue, su = _edge(c, 0)
+    oid = c.online()
+    u, y = np.array([ue + 0.5 * su]), np.array([0.2])
+    for _ in range(3):
+        oid.step(u, y, adapt=False)
+    theta = oid.parameter_vector()
+    names = oid.parameter_names()
+    pred = oid.predict_next(u, y)[0]
+    Jp = oid.parameter_jacobian(u, y)
+    Fp = np.empty_like(Jp)
+    h = 1e-6 * np.maximum(1.0, np.abs(theta))
+    for p in range(theta.size):
+        t = theta.copy()
+        t[p] += h[p]
+        oid.set_parameter_vector(t)
+        hi = oid.predict_next(u, y)[0]
+        t[p] -= 2 * h[p]
+        oid.set_parameter_vector(t)
+        lo = oid.predict_next(u, y)[0]
+        Fp[:, p] = (hi - lo) / (2 * h[p])
+    oid.set_parameter_vector(theta)
+    np.testing.assert_array_equal(oid.predict_next(u, y)[0], pred)
+    for kind in (":lin:", ":W[", ":c[", ":sigma["):
+        cols = [i for i, n in enumerate(names) if kind in n]
+        assert np.any(np.abs(Fp[:, cols]) > 0), kind
+        np.testing.assert_allclose(Jp[:, cols], Fp[:, cols], rtol=1e-4, atol=1e-7 * np.max(np.abs(Fp[:, cols])) + 1e-12,
+                                   err_msg=kind)
