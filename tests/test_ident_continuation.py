@@ -187,17 +187,13 @@ def test_parameter_jacobian_of_a_continued_model_beyond_the_range(model):
     names = oid.parameter_names()
     pred = oid.predict_next(u, y)[0]
     Jp = oid.parameter_jacobian(u, y)
-    Fp = np.empty_like(Jp)
+
+    def at(t):
+        oid.set_parameter_vector(t)
+        return oid.predict_next(u, y)[0]
+
     h = 1e-6 * np.maximum(1.0, np.abs(theta))
-    for p in range(theta.size):
-        t = theta.copy()
-        t[p] += h[p]
-        oid.set_parameter_vector(t)
-        hi = oid.predict_next(u, y)[0]
-        t[p] -= 2 * h[p]
-        oid.set_parameter_vector(t)
-        lo = oid.predict_next(u, y)[0]
-        Fp[:, p] = (hi - lo) / (2 * h[p])
+    Fp = np.column_stack([(at(theta + e) - at(theta - e)) / (2 * e[p]) for p, e in enumerate(np.diag(h))])
     oid.set_parameter_vector(theta)
     np.testing.assert_array_equal(oid.predict_next(u, y)[0], pred)
     for kind in (":lin:", ":W[", ":c[", ":sigma["):
