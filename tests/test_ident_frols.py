@@ -46,8 +46,8 @@ def test_forward_select_on_linear_data_takes_nothing_of_weight():
 
 
 def test_product_pool_names_every_pair_square_and_abs_term():
-    assert product_pool(["u", "v"]) == ("u*u", "u*v", "v*v", "|u|*u", "|v|*v")
-    assert product_pool(["y"], ["d"]) == ("y*y", "|y|*y", "d*d", "|d|*d", "y*d")
+    assert product_pool(["u", "v"])[:5] == ("u*u", "u*v", "v*v", "|u|*u", "|v|*v")
+    assert product_pool(["y"], ["d"]) == ("y*y", "|y|*y", "y*y*y", "d*d", "|d|*d", "y*d")
 
 
 def test_input_products_predict_as_their_regression_data_and_give_the_exact_sensitivity():

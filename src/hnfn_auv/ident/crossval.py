@@ -201,6 +201,10 @@ FROLS_MAX_TERMS = 3       # product terms per sub-model: the first 1..3 of forwa
 # each also with its product coefficients shrunk by these relative ridges (None: least squares) [choice:
 # identifier.PRODUCT_RIDGES' two larger ones; one-step least squares of quadratic terms is often too strong in free run]
 FROLS_RIDGES = (None, 1e-2, 1.0)
+# product candidates (with terms; the best by CV score as fitted) that also compete after the whole
+# simulation-error schedule, outside CV_TRAIN_BUDGET [choice: speed; the forward-selected terms are
+# one-step fits, the schedule refits their coefficients for the free run, as every other family's]
+CV_PRODUCT_TRAIN_TOP = 2
 
 
 def _is_product(key) -> bool:
@@ -393,8 +397,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     # 4. simulation-error training: (a) the best candidates as fitted and the best pure backbone
     #    after the short training; (b) every candidate of the search after the whole schedule,
     #    the best pure backbone first, then feed by feed, within the compute budget
-    # (models with aux states and the product families are not trained)
-    trainable = {k for k, lg in fitted.items() if train and supports(lg.models[0])}
+    # (models with aux states are not trained; the product families in (d) below)
+    trainable = {k for k, lg in fitted.items() if train and not _is_product(k) and supports(lg.models[0])}
     if trainable:
         ranked = sorted((k for k in pool if k[0] in trainable and np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
         top = ranked[:CV_TRAIN_TOP]
@@ -424,11 +428,22 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             add(key, combo, SCHEDULE)
         # (c) the best trained candidates with a residual (admissible first, then by CV score) also
         #     after the antecedent stages, continued from their schedule-trained fold models
-        with_res = sorted((k for k in pool if k[2] == SCHEDULE and k[1] != zero and np.isfinite(summary(pool[k])[0])),
+        with_res = sorted((k for k in pool if k[2] == SCHEDULE and k[1] != zero and not _is_product(k[0])
+                           and np.isfinite(summary(pool[k])[0])),
                           key=lambda k: (not admissible(pool[k]), summary(pool[k])[0]))
         for key, combo, _ in with_res[:CV_ANT_TOP]:
             say(f"lag {key}: simulation-error training of the antecedents in every fold")
             add(key, combo, ANTECEDENT)
+
+    # (d) the product families: the CV_PRODUCT_TRAIN_TOP best product candidates with terms (by CV
+    #     score as fitted, over every lag) after the whole schedule, outside the budget (as the
+    #     best pure backbone: every family's best is trained)
+    if train:
+        prods = sorted((k for k in pool if _is_product(k[0]) and not k[2] and k[1] != zero and supports(fitted[k[0]].models[0])
+                        and np.isfinite(summary(pool[k])[0])), key=lambda k: summary(pool[k])[0])
+        for key, combo, _ in prods[:CV_PRODUCT_TRAIN_TOP]:
+            say(f"lag {key[0]} products: simulation-error training (whole schedule) in every fold")
+            add(key, combo, SCHEDULE)
 
     # 5. choice: the admissible candidate with the lowest CV score
     def n_params(key, combo):

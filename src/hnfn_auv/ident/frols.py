@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["forward_select"]
+__all__ = ["forward_select", "product_pool"]
 
 
 def forward_select(forced: np.ndarray, candidates: np.ndarray, y: np.ndarray, max_terms: int,
@@ -78,11 +78,18 @@ def forward_select(forced: np.ndarray, candidates: np.ndarray, y: np.ndarray, ma
 def product_pool(outputs, inputs=()) -> tuple[str, ...]:
     """The candidate nonlinear terms of the log identifier's backbone, all at lag 0: every product
     of two fed-back outputs, squares included (``"u*r"``, ``"v*v"``: Coriolis / centripetal and
-    second-order terms), |y|y of each (``"|u|*u"``: quadratic damping), the same of the inputs
-    (``"delta*delta"``, ``"|delta|*delta"``) and every output times every input (``"u*delta"``).
-    The same pool for every data set; forward selection picks from it per sub-model."""
+    second-order terms), |y|y of each (``"|u|*u"``: quadratic damping), every product of three
+    outputs, cubes included (``"y*y*y"``: a cubic restoring force, ``"u*u*r"``), the same degree-2
+    terms of the inputs (``"delta*delta"``, ``"|delta|*delta"``) and every output times every input
+    (``"u*delta"``). The same pool for every data set; forward selection picks from it per sub-model.
+    [choice: degree 3 of the outputs only — C(n+2, 3) terms, 10 for three outputs — and at lag 0
+    only: the cube of the current output is the restoring term of a hardening spring discretised;
+    lagged copies would multiply the pool by the lag]"""
+    from itertools import combinations_with_replacement
+
     def sq(names):
         names = list(names)
         return tuple(f"{a}*{b}" for i, a in enumerate(names) for b in names[i:]) + tuple(f"|{a}|*{a}" for a in names)
 
-    return sq(outputs) + sq(inputs) + tuple(f"{y}*{u}" for y in outputs for u in inputs)
+    cubes = tuple("*".join(c) for c in combinations_with_replacement(list(outputs), 3))
+    return sq(outputs) + cubes + sq(inputs) + tuple(f"{y}*{u}" for y in outputs for u in inputs)

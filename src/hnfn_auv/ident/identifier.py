@@ -171,7 +171,15 @@ class CoupledIdentifier:
     def _product(self, output: str, name: str) -> tuple[int, int, int]:
         """``"a*b"`` (a(k) b(k)) or ``"|a|*b"`` (|a(k)| b(k)) at lag 0, as (kind, index of a, index
         of b): a product of two fed-back outputs (:func:`physics_terms`), of two inputs, or
-        ``"y*u"`` of an output and an input (``frols.product_pool``)."""
+        ``"y*u"`` of an output and an input (``frols.product_pool``); ``"a*b*c"`` of three outputs
+        (degree 3, ``"y*y*y"`` the cube) as (KIND_TRIPLE, index of a, index of b · n_outputs + index of c)."""
+        ys = self.output_names
+        if name.count("*") == 2:
+            f = name.split("*")
+            if all(x in ys for x in f):
+                return (K.KIND_TRIPLE, ys.index(f[0]), ys.index(f[1]) * len(ys) + ys.index(f[2]))
+            raise ValueError(f"sub-model {output!r}: product regressor {name!r}: a degree-3 term 'a*b*c' must have three "
+                             f"outputs {ys} as factors (all at lag 0)")
         left, right = name.split("*", 1)
         absolute = len(left) > 2 and left[0] == "|" and left[-1] == "|"
         a = left[1:-1] if absolute else left
@@ -235,6 +243,10 @@ class CoupledIdentifier:
                 continue
             if kind == K.KIND_ABS_PRODUCT:
                 cols.append(np.abs(Yr[ks, idx]) * Yr[ks, lag])
+                continue
+            if kind == K.KIND_TRIPLE:
+                ny = self.n_outputs
+                cols.append(Yr[ks, idx] * Yr[ks, lag // ny] * Yr[ks, lag % ny])
                 continue
             if kind in (K.KIND_UU_PRODUCT, K.KIND_ABS_UU_PRODUCT, K.KIND_YU_PRODUCT):
                 first = Yr[ks, idx] if kind == K.KIND_YU_PRODUCT else U[ks, idx]
@@ -607,13 +619,17 @@ class CoupledIdentifier:
 
     def _clip_products(self, j: int, X: np.ndarray) -> np.ndarray:
         """The product columns of sub-model ``j``'s regressors clipped to the range the kernel lets
-        them enter the backbone with (their range in the set-1 pairs, ``prod_range_``, ± ``x_clip``)."""
+        them enter the backbone with (their range in the set-1 pairs, ``prod_range_``, ± ``x_clip``;
+        the degree-3 terms are not clipped, ``kernels.KIND_TRIPLE``)."""
         prod = self._product_mask(j)
         if not prod.any() or self.x_clip <= 0:
             return X
         X = X.copy()
         pr = self.prod_range_[j]
-        X[:, prod] = np.clip(X[:, prod], pr[:, 0] - self.x_clip * pr[:, 1], pr[:, 0] + self.x_clip * pr[:, 1])
+        lo, hi = pr[:, 0] - self.x_clip * pr[:, 1], pr[:, 0] + self.x_clip * pr[:, 1]
+        triple = np.array([kind == K.KIND_TRIPLE for kind, _, _ in self._regs[j]], dtype=bool)[prod]
+        lo[triple], hi[triple] = -np.inf, np.inf
+        X[:, prod] = np.clip(X[:, prod], lo, hi)
         return X
 
     def train_gradient(self, recs1, recs2) -> None:

@@ -19,8 +19,10 @@ Flat layout (all C-contiguous)
                           the domain it was trained on [choice]; y_clip > 0 keeps every prediction
                           inside ±y_clip (normalised) of its own fed-back regressor's training range
                           (if it has one), a divergence guard; 0 disables each.
-``RI (n_reg, 3) int64``   [kind (0 input, 1 output, 2 auxiliary, 3 product ỹ_a ỹ_b, 4 |ỹ_a| ỹ_b), index, lag
-                          (for 3 and 4: index a, and b in the lag slot; both outputs at lag 0)]
+``RI (n_reg, 3) int64``   [kind (0 input, 1 output, 2 auxiliary, 3 product ỹ_a ỹ_b, 4 |ỹ_a| ỹ_b, 5-7 the
+                          products with inputs, 8 degree 3 ỹ_a ỹ_b ỹ_c), index, lag
+                          (for 3-7: index a, and b in the lag slot; for 8: a, and b·ny + c in the lag
+                          slot; every factor at lag 0)]
 ``RF (n_reg, 3) float64`` [x_offset, x_scale, lin] (normalised x = (raw − offset) / scale; lin = the
                           coefficient of the raw, unclipped regressor in the linear backbone)
 
@@ -51,7 +53,7 @@ from hnfn_auv.hnfn.kernels import _bp_update_ws, _input_gradient_ws, forward_cor
 # composition by other kernels but are not public API: :class:`hnfn_auv.ident.identifier.CoupledIdentifier`
 # is the named structure around them.
 __all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "KIND_UU_PRODUCT", "KIND_ABS_UU_PRODUCT",
-           "KIND_YU_PRODUCT", "SI_COLUMNS"]
+           "KIND_YU_PRODUCT", "KIND_TRIPLE", "SI_COLUMNS"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
 
@@ -63,6 +65,11 @@ KIND_ABS_PRODUCT = 4  # |ỹ_idx(k)| · ỹ_lag(k)
 KIND_UU_PRODUCT = 5   # u_idx(k) · u_lag(k): a product of two inputs at lag 0
 KIND_ABS_UU_PRODUCT = 6  # |u_idx(k)| · u_lag(k)
 KIND_YU_PRODUCT = 7   # ỹ_idx(k) · u_lag(k): a fed-back output times an input
+# ỹ_a(k) ỹ_b(k) ỹ_c(k), a = idx, b = lag // ny, c = lag % ny: a degree-3 product of fed-back outputs
+# (the cube ỹ_a³ when a = b = c). Not clipped to its training range, unlike the kinds 3-7 [choice: a
+# cubic restoring force is the term that must extrapolate (a hardening spring beyond the estimation
+# amplitude); its factors are fed-back outputs, which the prediction guard y_clip bounds]
+KIND_TRIPLE = 8
 
 
 @njit(cache=True)
@@ -111,9 +118,12 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
             v = abs(hu[0, idx]) * hu[0, lag]
         elif kind == KIND_YU_PRODUCT:
             v = hy[0, idx] * hu[0, lag]
+        elif kind == KIND_TRIPLE:
+            ny = hy.shape[1]
+            v = hy[0, idx] * hy[0, lag // ny] * hy[0, lag % ny]
         else:
             v = aux[idx]
-        if lim > 0.0 and kind >= KIND_PRODUCT:
+        if lim > 0.0 and kind >= KIND_PRODUCT and kind != KIND_TRIPLE:
             # a product term enters the backbone only within its training range (clipped like
             # the HNFN's regressors): outside the data a quadratic term is not extrapolated
             vhi = RF[ro + q, 0] + lim * RF[ro + q, 1]
@@ -157,6 +167,31 @@ def _product_sensitivity(kind, a, b, coef, used, hy, hu, out):
         if used != hy[0, a] * hu[0, b]:
             return
         out[b] += coef * hy[0, a]
+
+
+@njit(cache=True)
+def product_output_derivative(kind, a, b, o, used, hy, hu):
+    """d(term)/dỹ_o(k) of a product term (kinds 3-8): the derivative of the value the backbone
+    reads, ``used``, with respect to the fed-back output o at lag 0; 0.0 where the term was
+    clipped to its training range (``used`` differs from the unclipped value) or does not
+    contain ỹ_o (a product of inputs)."""
+    if kind == KIND_PRODUCT:
+        if used != hy[0, a] * hy[0, b]:
+            return 0.0
+        return (hy[0, b] if a == o else 0.0) + (hy[0, a] if b == o else 0.0)
+    if kind == KIND_ABS_PRODUCT:
+        if used != abs(hy[0, a]) * hy[0, b]:
+            return 0.0
+        return (np.sign(hy[0, a]) * hy[0, b] if a == o else 0.0) + (abs(hy[0, a]) if b == o else 0.0)
+    if kind == KIND_YU_PRODUCT:
+        if a != o or used != hy[0, a] * hu[0, b]:
+            return 0.0
+        return hu[0, b]
+    if kind == KIND_TRIPLE:
+        ny = hy.shape[1]
+        f0, f1, f2 = hy[0, a], hy[0, b // ny], hy[0, b % ny]
+        return (f1 * f2 if a == o else 0.0) + (f0 * f2 if b // ny == o else 0.0) + (f0 * f1 if b % ny == o else 0.0)
+    return 0.0
 
 
 @njit(cache=True)
@@ -313,7 +348,7 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
                     sens[o, RI[ro + q, 1]] += RF[ro + q, 2]
                     if q < N:
                         direct = True
-                elif RI[ro + q, 0] >= KIND_UU_PRODUCT and RF[ro + q, 2] != 0.0:
+                elif KIND_UU_PRODUCT <= RI[ro + q, 0] <= KIND_YU_PRODUCT and RF[ro + q, 2] != 0.0:
                     _product_sensitivity(RI[ro + q, 0], RI[ro + q, 1], RI[ro + q, 2], RF[ro + q, 2], raw_w[q], hy, hu, sens[o])
         nonzero = False  # a residual HNFN with all-zero consequents outputs exactly 0 (gradient 0): skip it
         for m in range(wo, wo + M * R):

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from hnfn_auv.hnfn.kernels import forward_details_r, output_gradients_ws
-from hnfn_auv.ident.kernels import clip_prediction, sub_hnfn, sub_regressors
+from hnfn_auv.ident.kernels import KIND_AUX, KIND_PRODUCT, clip_prediction, product_output_derivative, sub_hnfn, sub_regressors
 
 __all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_error", "train_schedule", "supports", "LM_ITERATIONS",
            "TRAIN_STAGES", "ANTECEDENT_STAGES", "FREE_RUN_ROWS", "FREE_RUN_WINDOW", "SIGMA_MIN"]
@@ -182,8 +182,7 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
                     else:
                         g[a] = 1.0
                         for q in range(N):
-                            lag = RI[ro + q, 2]
-                            g[a + 1 + q] = hu[lag, RI[ro + q, 1]] if RI[ro + q, 0] == 0 else hy[lag, RI[ro + q, 1]]
+                            g[a + 1 + q] = raw[q]  # the value the backbone read (a product term clipped to its range)
                         nW = 4 * Nh * R if nj > N + 1 else 0
                         if nW:
                             for m in range(4 * Nh):
@@ -205,13 +204,21 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
                                     g[asg + r * Nh + i] = dr * sv * d * d / (v * v)
                         # through the recursion: the sub-model's own fed-back output
                         for q in range(N):
-                            if RI[ro + q, 0] == 1 and RI[ro + q, 1] == o:
+                            kq = RI[ro + q, 0]
+                            if kq == 1 and RI[ro + q, 1] == o:
                                 coef = RF[ro + q, 2]
                                 if active and q < Nh and inside[q] != 0.0:
                                     coef += SF[j, 3] * gx[q] / RF[ro + q, 1]
                                 lag = RI[ro + q, 2]
                                 for p_ in range(nj):
                                     g[a + p_] += coef * Sens[lag, a + p_]
+                            elif kq >= KIND_PRODUCT and RF[ro + q, 2] != 0.0:
+                                # a product term of ỹ_o(k) (lag 0; the backbone reads it, the HNFN does not)
+                                coef = RF[ro + q, 2] * product_output_derivative(kq, RI[ro + q, 1], RI[ro + q, 2], o, raw[q],
+                                                                                 hy, hu)
+                                if coef != 0.0:
+                                    for p_ in range(nj):
+                                        g[a + p_] += coef * Sens[0, a + p_]
                         if SI[j, 3] == 1:
                             for p_ in range(nj):
                                 g[a + p_] += Sens[0, a + p_]
@@ -231,10 +238,10 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
 
 
 def supports(model) -> bool:
-    """Whether the windowed simulation reproduces ``model``: every regressor an input or an output
-    (kinds 0 and 1 of ``ident.kernels``); models with aux states or other kinds keep the
+    """Whether the windowed simulation reproduces ``model``: every regressor an input, an output or
+    a product term (``ident.kernels``' kinds 0, 1 and 3-8); models with aux states keep the
     pseudo-linear training only."""
-    return not model.n_aux and bool(np.all(np.asarray(model._RI)[:, 0] <= 1))
+    return not model.n_aux and bool(np.all(np.asarray(model._RI)[:, 0] != KIND_AUX))
 
 
 def window_plan(n: int, L: int, window: int | None) -> tuple[np.ndarray, np.ndarray]:
@@ -280,7 +287,7 @@ class _Problem:
         n_sub = len(model.submodels)
         self.poff = np.zeros(n_sub, dtype=np.int64)
         self.npar = np.zeros(n_sub, dtype=np.int64)
-        self.nlin, self.nw, self.nant, self.pure, self.out = {}, {}, {}, {}, {}
+        self.nlin, self.nw, self.nant, self.pure, self.out, self.frozen = {}, {}, {}, {}, {}, {}
         off = 0
         for j in self.subs:
             N = len(model.submodels[j].regressors)
@@ -292,6 +299,11 @@ class _Problem:
             self.nw[j] = 0 if self.pure[j] else int(model.models_[j].weights_.size)
             self.nant[j] = 2 * int(model.models_[j].centers_.size) if (self.antecedents and self.nw[j]) else 0
             self.npar[j] = N + 1 + self.nw[j] + self.nant[j]
+            # product terms the structure left out (coefficient 0) stay out: their columns of the
+            # Jacobian are zeroed, so the Levenberg–Marquardt step never moves them
+            ro = int(model._SI[j, 4])
+            self.frozen[j] = np.array([1 + q for q in range(N) if model._RI[ro + q, 0] >= KIND_PRODUCT
+                                       and model._RF[ro + q, 2] == 0.0], dtype=np.int64)
             off += int(self.npar[j])
         self.n_par = off
         tg = np.vstack([p[4] for p in self.plans]) if self.plans else np.zeros((0, model.n_outputs))
@@ -352,6 +364,7 @@ class _Problem:
             res[j] = D[mk, o] / self.sd[o]
             if jac:
                 jb[j] = Jall[mk][:, self.block(j)] / self.sd[o]
+                jb[j][:, self.frozen[j]] = 0.0
         return res, jb, clip
 
 
