@@ -149,8 +149,13 @@ def test_product_options_start_from_arx_and_add_terms_in_order():
         prod = m._product_mask(j)
         assert np.all(lin0[1:][prod] == 0.0)  # option 0 is the linear backbone, ARX itself
         nr = len(FROLS_RIDGES)
-        assert len(opts[j]) == 1 + len(terms[j]) * nr and len(terms[j]) <= FROLS_MAX_TERMS
-        for i in range(1, len(opts[j])):
+        nc = len(m.hnfn_candidates)
+        assert len(opts[j]) == 1 + FROLS_MAX_TERMS * nr + nc and len(terms[j]) <= FROLS_MAX_TERMS
+        # then one residual HNFN per candidate on the backbone with every term (least squares)
+        for i in range(1 + FROLS_MAX_TERMS * nr, len(opts[j])):
+            h, lin = opts[j][i]
+            assert np.any(h.weights_) and np.array_equal(lin, opts[j][1 + (FROLS_MAX_TERMS - 1) * nr][1])
+        for i in range(1, 1 + len(terms[j]) * nr):
             t = (i - 1) // nr + 1  # the first t terms, at ridge FROLS_RIDGES[(i - 1) % nr]
             nz = [m.submodels[j].regressors[q] for q in np.flatnonzero(opts[j][i][1][1:] * prod)]
             assert sorted(nz) == sorted(terms[j][:t])

@@ -50,8 +50,10 @@ def test_cv_selects_the_cube_and_its_free_run_extrapolates_far_better_than_arx()
     y = _duffing(u) + 0.002 * rng.standard_normal(u.size)
     U, Y = u[:, None], y[:, None]
     make = lambda n: _no_residual(backbone_identifier(("u",), ("y",), 1.0, n))  # noqa: E731
-    prod = lambda n: _no_residual(backbone_identifier(("u",), ("y",), 1.0, n, products=product_pool(("y",))))  # noqa: E731
+    # the product family with its residual HNFN candidates (the plain family without, for speed)
+    prod = lambda n: backbone_identifier(("u",), ("y",), 1.0, n, products=product_pool(("y",)))  # noqa: E731
     model, tried = select_cv(make, [U[:1100]], [Y[:1100]], [U[1100:]], [Y[1100:]], lags=(2,), products=prod)
+    assert any(k.startswith("lag 2 products [products:3+") for k in tried)  # product backbone + residual HNFN
     assert model.selection_["chosen"].startswith("lag 2 products")
     assert "y*y*y" in model.selection_["products"]["y"]
     coef = dict(zip(model.submodels[0].regressors, model.lin_[0][1:]))

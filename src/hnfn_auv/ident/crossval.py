@@ -26,14 +26,18 @@ cross-validation"):
   continued from each fold's schedule-trained model): a variant, chosen only by its CV score.
 * **Product backbones** (with ``products``; ``identify_log`` always gives it). For every lag n a
   second family (n, ``PRODUCT_KEY``): in every fold, on its training records, the sub-models
-  also carry the product terms of ``frols.product_pool`` (outputs × outputs, |y|y, inputs ×
-  inputs, |u|u, outputs × inputs, all at lag 0); forward selection by orthogonal least squares
+  also carry the product terms of ``frols.product_pool`` (outputs × outputs, |y|y, the degree-3
+  products of the outputs, cubes included; with the inputs also inputs × inputs, |u|u, outputs ×
+  inputs; all at lag 0); forward selection by orthogonal least squares
   (``frols.forward_select``, the ARX regressors and the intercept forced in) orders them per
-  sub-model, and the options of a sub-model are the linear backbone (ARX) and linear + the first
+  sub-model, and the options of a sub-model are the linear backbone (ARX), linear + the first
   t = 1..``FROLS_MAX_TERMS`` terms, refitted by least squares and at the ridges of
-  ``FROLS_RIDGES`` (``product_options``). They enter the same greedy per-output search from
-  ARX, under the same admissibility, the same score; the family never gets a residual HNFN or the
-  simulation-error training (the windowed simulation covers input and output regressors only).
+  ``FROLS_RIDGES``, and the backbone with every term taken carrying each residual HNFN candidate
+  fitted on its one-step residual (``product_options``). They enter the same greedy per-output
+  search from ARX, under the same admissibility, the same score; the ``CV_PRODUCT_TRAIN_TOP``
+  best product candidates with terms (as fitted) also compete after the whole simulation-error
+  schedule (backbone coefficients of the terms taken and the consequents; terms left out stay
+  out), outside ``CV_TRAIN_BUDGET``.
 * **Score.** Free-run RMSE of every output on the held block, divided by the output's standard
   deviation over the whole estimation record; per fold the root mean square over the outputs;
   the CV score is the mean over the folds. Every candidate, whatever its lag, starts from the
@@ -68,7 +72,8 @@ import numpy as np
 from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
-__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "blocked_folds", "select_cv", "reference_arx"]
+__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP", "blocked_folds",
+           "select_cv", "reference_arx"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
@@ -216,11 +221,18 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
     """The backbone options of a fitted product-family model ``m`` on ``recs``: per sub-model
     [(zero HNFN, the linear backbone = ARX)] + [(zero HNFN, linear + the first t product terms of
     forward selection (``frols.forward_select``, the linear regressors and intercept forced in),
-    refitted by least squares) for t = 1..``FROLS_MAX_TERMS``], and the terms in the order taken."""
+    refitted by least squares and at the ridges of ``FROLS_RIDGES``) for t = 1..``FROLS_MAX_TERMS``]
+    + [(a residual HNFN candidate of ``m.hnfn_candidates`` fitted on the one-step residual of the
+    backbone with every term taken (least squares), that backbone) for each candidate], and the
+    terms in the order taken. The positions are the same in every fold: where forward selection
+    took fewer than ``FROLS_MAX_TERMS`` terms the options of the last t taken repeat (duplicates,
+    never a different model under the same index)."""
+    from hnfn_auv.hnfn import HNFNRegressor
     from hnfn_auv.ident.arx import lstsq_scaled
     from hnfn_auv.ident.frols import forward_select
 
     options, terms = [], []
+    nr = len(FROLS_RIDGES)
     for j, sm in enumerate(m.submodels):
         X, y = m._pairs(j, recs)
         prod = m._product_mask(j)
@@ -243,12 +255,32 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
                 v[0] = th[-1]
                 v[1:][cols] = th[:-1]
                 opts.append((m.models_[j], v))
+        last = opts[-nr:] if order else opts[:1] * nr
+        opts += last * (FROLS_MAX_TERMS - len(order))
+        # the residual HNFN on the richest polynomial backbone (every term taken, least squares)
+        # [choice: one backbone and the one-step feed only — the plain family's candidates × its
+        # three feeds on every backbone option would multiply the fitting cost by 30; the
+        # simulation-error schedule then refits the backbone and the consequents together]
+        base = opts[-nr][1]
+        nh = m.n_hnfn_[j]
+        kw = {**m.hnfn, **m.hnfn_per_output.get(sm.output, {}), "de": None}
+        r = y - X @ base[1:] - base[0]
+        for cand in m.hnfn_candidates:
+            opts.append((HNFNRegressor(**{**kw, **cand, "de": None}).fit(X[:, :nh], r) if X.shape[0] >= nh + 10 else m.models_[j],
+                         base.copy()))
         options.append(opts)
         terms.append([sm.regressors[i] for i in pidx[order]])
-    m.candidate_labels_ = ["none"] + [f"products:{t}" + ("" if r is None else f" ridge {r:g}")
-                                      for t in range(1, FROLS_MAX_TERMS + 1) for r in FROLS_RIDGES]
+    m.candidate_labels_ = (["none"] + [f"products:{t}" + ("" if r is None else f" ridge {r:g}")
+                                       for t in range(1, FROLS_MAX_TERMS + 1) for r in FROLS_RIDGES]
+                           + [f"products:{FROLS_MAX_TERMS}+{i}:one-step" for i in range(len(m.hnfn_candidates))])
     m.product_terms_ = terms
     return options, terms
+
+
+def _product_residual(i: int) -> int:
+    """The residual HNFN candidate of option ``i`` of a product family (``product_options``), or -1."""
+    base = 1 + FROLS_MAX_TERMS * len(FROLS_RIDGES)
+    return i - base if i >= base else -1
 
 
 def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=None, aux=None, lag_of=int, arx_keys=None,
@@ -454,7 +486,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             o = opts[j][i]
             h, lin = o if isinstance(o, tuple) else (o, m.lin_[j])
             n += int(np.count_nonzero(lin)) if _is_product(key) else len(lin)
-            if i and not isinstance(o, tuple):
+            if i and (not isinstance(o, tuple) or _product_residual(i) >= 0):
                 n += h.weights_.size + h.centers_.size + h.sigmas_.size
         return int(n)
 
@@ -494,7 +526,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
     prod_fam = _is_product(key)
-    model.selected_ = {sm.output: ((i - 1) // nf if i and not prod_fam else -1) for sm, i in zip(model.submodels, combo)}
+    model.selected_ = {sm.output: (_product_residual(i) if prod_fam else (i - 1) // nf if i else -1)
+                       for sm, i in zip(model.submodels, combo)}
     lab = model.candidate_labels_
     model.selection_ = {
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
