@@ -141,27 +141,28 @@ class _OneBlock:
         return [r[self.j]], ([J[self.j]] if jac else None), c
 
 
-def _single_output_product_model():
-    rng = np.random.default_rng(5)
+def _spring_model(seed):
+    """A lag-2 product-family model of the hardening spring, fitted (product coefficients 0), and its record."""
+    rng = np.random.default_rng(seed)
     u = _steps(rng, 800, 1.0)
     y = _duffing(u) + 0.002 * rng.standard_normal(u.size)
     m = backbone_identifier(("u",), ("y",), 1.0, 2, products=product_pool(("y",)))
     recs = m._records([u[:, None]], [y[:, None]], None)
     m.fit([u[:, None]], [y[:, None]], None)
+    return m, recs
+
+
+def _single_output_product_model():
+    m, recs = _spring_model(5)
     X, t = m._pairs(0, recs)
     th = np.linalg.lstsq(np.column_stack([X, np.ones(len(X))]), t, rcond=None)[0]
-    m.lin_[0] = np.concatenate([[th[-1]], th[:-1]])
+    m.lin_[0] = np.concatenate([[th[-1]], th[:-1]])  # every term in (y², |y|y, y³)
     m._pack()
     return m, recs
 
 
 def test_terms_left_out_stay_out_of_the_simulation_error_training():
-    rng = np.random.default_rng(7)
-    u = _steps(rng, 800, 1.0)
-    y = _duffing(u) + 0.002 * rng.standard_normal(u.size)
-    m = backbone_identifier(("u",), ("y",), 1.0, 2, products=product_pool(("y",)))
-    recs = m._records([u[:, None]], [y[:, None]], None)
-    m.fit([u[:, None]], [y[:, None]], None)
+    m, recs = _spring_model(7)
     opts, terms = product_options(m, recs)
     m.models_[0], m.lin_[0] = opts[0][1][0], opts[0][1][1].copy()  # the first forward-selected term only
     m._pack()
