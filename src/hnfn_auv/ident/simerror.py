@@ -384,7 +384,7 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
     ``SIGMA_MAX``] and its centres inside the regressors' clip range ±x_clip, where the HNFN's
     inputs live."""
     if not supports(model):
-        raise ValueError("simulation-error training: only input and output regressors are supported (no aux states)")
+        raise ValueError("simulation-error training: models with aux states are not supported (input, output and product regressors are)")
     pb = _Problem(model, recs, window, range(len(model.submodels)) if subs is None else subs, max_rows, antecedents)
     subs = [j for j in pb.subs if pb.mask[j].sum() >= pb.npar[j] + 10]
     if not pb.plans or not subs:
