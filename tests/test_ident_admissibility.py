@@ -20,9 +20,8 @@ def _every_fold(E, R, tol=SELECTION_TOLERANCE):
 
 
 def test_one_noisy_fold_does_not_veto_a_candidate_that_wins_on_average():
-    # output 0 wins by 30-40 % in every fold; output 1 ties on average, 3.5 % worse in one fold
-    # (the KVLCC2 pattern: a better v fed to the r sub-model moves r a little either way)
-    E = REF * np.array([[0.62, 0.985], [0.70, 1.003], [0.66, 1.035], [0.64, 0.978]])
+    # output 0 wins by 30-40 % in every fold; output 1 better on average, 3.5 % worse in one fold
+    E = REF * np.array([[0.62, 0.965], [0.70, 0.97], [0.66, 1.035], [0.64, 0.958]])
     assert not _every_fold(E, REF)
     assert admissible_errors(E, REF)
 
@@ -31,12 +30,12 @@ def test_a_candidate_that_loses_one_output_on_average_is_refused():
     # a large win on output 0, output 1 worse by 1.5-2.5 % in every fold (each fold within 5 %)
     E = REF * np.array([[0.5, 1.02], [0.5, 1.015], [0.5, 1.025], [0.5, 1.02]])
     assert not admissible_errors(E, REF)
-    # the mean log-ratio decides, not the count of folds: 1.03 once and ties elsewhere (mean 0.74 %) passes
+    # one fold at 1.03 and exact ties elsewhere: mean 0.74 % but its standard error as large: refused
     E = REF * np.array([[0.5, 1.03], [0.5, 1.0], [0.5, 1.0], [0.5, 1.0]])
-    assert admissible_errors(E, REF)
-    # ... and 1.045 twice (mean 2.2 %) does not
-    E = REF * np.array([[0.5, 1.045], [0.5, 1.045], [0.5, 1.0], [0.5, 0.999]])
     assert not admissible_errors(E, REF)
+    # 1.03 once, made up for by the other folds with margin: admitted
+    E = REF * np.array([[0.5, 1.03], [0.5, 0.97], [0.5, 0.96], [0.5, 0.97]])
+    assert admissible_errors(E, REF)
 
 
 def test_a_fold_beyond_the_five_percent_bound_is_refused_however_good_the_mean():
@@ -105,7 +104,8 @@ def test_select_cv_takes_the_candidate_one_fold_would_have_vetoed():
     for r in tried.values():
         F = np.array(r["fold_nrmse"])
         d = np.log(F / ref) if np.all(np.isfinite(F)) else None
-        ok = d is not None and bool(np.all(F <= (1 + SELECTION_FOLD_CAP) * ref + 1e-15) and np.all(d.mean(axis=0) <= np.log1p(SELECTION_TOLERANCE) + 1e-12))
+        ok = d is not None and bool(np.all(F <= (1 + SELECTION_FOLD_CAP) * ref + 1e-15) and np.all(
+            d.mean(axis=0) + d.std(axis=0, ddof=1) / np.sqrt(len(d)) <= np.log1p(SELECTION_TOLERANCE) + 1e-12))
         assert r["admissible"] == ok
     # on a fresh record of the same system: far better than ARX(1, 1) on a, and better on b too
     Uf, Yf = _system(3000, 9, 0.05)

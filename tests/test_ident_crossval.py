@@ -154,7 +154,7 @@ def test_common_start_scores_every_lag_from_the_same_measured_history():
 def test_never_worse_than_arx_on_every_output_in_every_fold():
     """The admissibility bookkeeping of the rule: a candidate is admissible exactly when the paired
     per-output test over the folds passes (computed here by hand: no fold more than 5 % worse than
-    the CV-chosen ARX, the mean log-ratio over the folds within 1 %); the ARX reference is the
+    the CV-chosen ARX, the mean log-ratio over the folds + 1 SE within 1 %); the ARX reference is the
     lowest order within one standard error of the best ARX order."""
     rng = np.random.default_rng(1)
     u = _aprbs(rng, 1000, 1.5)
@@ -168,7 +168,8 @@ def test_never_worse_than_arx_on_every_output_in_every_fold():
         ok = bool(np.all(np.isfinite(E)))
         if ok:
             d = np.log(E / E_ref)
-            ok = bool(np.all(E <= 1.05 * E_ref + 1e-15) and np.all(d.mean(axis=0) <= np.log(1.01) + 1e-12))
+            se = d.std(axis=0, ddof=1) / np.sqrt(len(d))
+            ok = bool(np.all(E <= 1.05 * E_ref + 1e-15) and np.all(d.mean(axis=0) + se <= np.log(1.01) + 1e-12))
         assert row["admissible"] == ok
     assert tried[f"lag {ref['lag']} [none]"]["admissible"]
     chosen = tried[model.selection_["chosen"]]
