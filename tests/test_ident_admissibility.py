@@ -1,12 +1,13 @@
-"""The admissibility of the blocked cross-validation (``crossval.admissible_errors``): the paired
-per-output test over the folds that replaced "within 1 % of ARX in every fold" (2026-12-16)."""
+"""The admissibility of the blocked cross-validation (``crossval.admissible_errors``): within 1 %
+of the ARX reference in every fold and on every output. A paired per-output test over the folds
+was measured instead on 2026-12-16 and not kept (docs/benchmarks.md); these tests pin the rule
+kept, including the cost of that choice (one fold vetoes a candidate that wins on average)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from hnfn_auv.ident.arx import ARXModel
-from hnfn_auv.ident.crossval import SELECTION_FOLD_CAP, admissible_errors, select_cv
+from hnfn_auv.ident.crossval import admissible_errors, select_cv
 from hnfn_auv.ident.frols import product_pool
 from hnfn_auv.ident.from_logs import backbone_identifier
 from hnfn_auv.ident.identifier import SELECTION_TOLERANCE
@@ -14,58 +15,28 @@ from hnfn_auv.ident.identifier import SELECTION_TOLERANCE
 REF = np.array([[0.50, 0.40], [0.30, 0.20], [0.45, 0.35], [0.60, 0.25]])  # folds x outputs
 
 
-def _every_fold(E, R, tol=SELECTION_TOLERANCE):
-    """The rule before: within the tolerance in every fold and on every output."""
-    return bool(np.all(E <= R * (1 + tol)))
-
-
-def test_one_noisy_fold_does_not_veto_a_candidate_that_wins_on_average():
-    # output 0 wins by 30-40 % in every fold; output 1 better on average, 3.5 % worse in one fold
-    E = REF * np.array([[0.62, 0.965], [0.70, 0.97], [0.66, 1.035], [0.64, 0.958]])
-    assert not _every_fold(E, REF)
-    assert admissible_errors(E, REF)
-
-
-def test_a_candidate_that_loses_one_output_on_average_is_refused():
-    # a large win on output 0, output 1 worse by 1.5-2.5 % in every fold (each fold within 5 %)
-    E = REF * np.array([[0.5, 1.02], [0.5, 1.015], [0.5, 1.025], [0.5, 1.02]])
-    assert not admissible_errors(E, REF)
-    # one fold at 1.03 and exact ties elsewhere: mean 0.74 % but its standard error as large: refused
-    E = REF * np.array([[0.5, 1.03], [0.5, 1.0], [0.5, 1.0], [0.5, 1.0]])
-    assert not admissible_errors(E, REF)
-    # 1.03 once, made up for by the other folds with margin: admitted
-    E = REF * np.array([[0.5, 1.03], [0.5, 0.97], [0.5, 0.96], [0.5, 0.97]])
-    assert admissible_errors(E, REF)
-
-
-def test_a_fold_beyond_the_five_percent_bound_is_refused_however_good_the_mean():
-    # the blind KVLCC2 pattern: half the error in three folds, 1.84 x in the fourth
-    E = REF * np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 0.5], [0.5, 1.84]])
-    assert not admissible_errors(E, REF)
-    E = REF * np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 0.5], [0.5, 1.0 + SELECTION_FOLD_CAP + 1e-6]])
-    assert not admissible_errors(E, REF)
-    E = REF * np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 0.5], [0.5, 1.0 + SELECTION_FOLD_CAP - 1e-6]])
+def test_within_the_tolerance_in_every_fold_and_output():
+    assert admissible_errors(REF, REF)  # the reference itself: the worst case is ARX
+    E = REF * np.array([[0.5, 1.0], [0.6, 1.009], [0.5, 0.99], [0.7, 1.0]])
     assert admissible_errors(E, REF)
     E = REF.copy()
     E[2, 0] = np.nan  # a diverged free run in one fold
     assert not admissible_errors(E, REF)
 
 
-def test_the_rule_only_admits_more_than_the_every_fold_rule():
-    """Everything within 1 % in every fold stays admissible (so the reference, and the worst case,
-    are ARX as before); random fold matrices, 2-6 folds."""
-    rng = np.random.default_rng(0)
-    n_old = n_new = 0
-    for _ in range(2000):
-        K = int(rng.integers(2, 7))
-        R = rng.uniform(0.1, 1.0, (K, 3))
-        E = R * np.exp(rng.normal(-0.02, 0.03, (K, 3)))
-        old, new = _every_fold(E, R), admissible_errors(E, R)
-        assert new or not old
-        n_old += old
-        n_new += new
-    assert admissible_errors(REF, REF)
-    assert n_new > n_old > 0  # the test sees both kinds
+def test_a_candidate_that_loses_one_output_on_average_is_refused():
+    # a large win on output 0, output 1 worse by 1.5-2.5 % in every fold
+    E = REF * np.array([[0.5, 1.02], [0.5, 1.015], [0.5, 1.025], [0.5, 1.02]])
+    assert not admissible_errors(E, REF)
+
+
+def test_one_fold_over_the_tolerance_vetoes_however_good_the_mean():
+    """The cost of the guarantee, kept on purpose: the KVLCC2 zig-zag pattern (v better in every
+    fold, r 3.5 % worse in one) is refused; admitted by the paired test it lost r on validation."""
+    E = REF * np.array([[0.62, 0.965], [0.70, 0.97], [0.66, 1.035], [0.64, 0.958]])
+    assert not admissible_errors(E, REF)
+    E[2, 1] = REF[2, 1] * (1.0 + SELECTION_TOLERANCE)
+    assert admissible_errors(E, REF)
 
 
 def _system(n, seed, noise):
@@ -84,7 +55,7 @@ def _no_residual(m):
     return m
 
 
-def test_select_cv_takes_the_candidate_one_fold_would_have_vetoed():
+def test_select_cv_chooses_among_the_every_fold_admissible_only():
     names = ("a", "b")
     U, Y = _system(600, 1, 0.05)
     make = lambda n: _no_residual(backbone_identifier(("d",), names, 1.0, n))  # noqa: E731
@@ -92,24 +63,12 @@ def test_select_cv_takes_the_candidate_one_fold_would_have_vetoed():
     model, tried = select_cv(make, [U[:450]], [Y[:450]], [U[450:]], [Y[450:]], lags=(1,), products=prod)
     ref = np.array(tried["lag 1 [none,none]"]["fold_nrmse"])
     ch = tried[model.selection_["chosen"]]
-    E = np.array(ch["fold_nrmse"])
-    assert ch["admissible"] and model.selection_["chosen"].startswith("lag 1 products")
-    # b is more than 1 % worse than ARX in some fold (the old rule's veto), better on average
-    assert np.max(E[:, 1] / ref[:, 1]) > 1.0 + SELECTION_TOLERANCE
-    assert np.mean(np.log(E[:, 1] / ref[:, 1])) < 0.0
-    # and the best candidate the every-fold rule admits scores clearly worse in CV
-    old = min(r["cv_score"] for r in tried.values() if _every_fold(np.array(r["fold_nrmse"]), ref))
-    assert ch["cv_score"] < 0.92 * old
-    # every admissible row passes the paired test by hand; the refused ones fail it
-    for r in tried.values():
+    assert model.selection_["chosen"].startswith("lag 1 products")
+    for r in tried.values():  # the bookkeeping, by hand
         F = np.array(r["fold_nrmse"])
-        d = np.log(F / ref) if np.all(np.isfinite(F)) else None
-        ok = d is not None and bool(np.all(F <= (1 + SELECTION_FOLD_CAP) * ref + 1e-15) and np.all(
-            d.mean(axis=0) + d.std(axis=0, ddof=1) / np.sqrt(len(d)) <= np.log1p(SELECTION_TOLERANCE) + 1e-12))
-        assert r["admissible"] == ok
-    # on a fresh record of the same system: far better than ARX(1, 1) on a, and better on b too
-    Uf, Yf = _system(3000, 9, 0.05)
-    arx = ARXModel(1, 1).fit(Y, U)
-    e_h = np.sqrt(np.mean((model.predict(Uf, Yf, None, "free_run", n_initial=4)[4:] - Yf[4:]) ** 2, axis=0))
-    e_a = np.sqrt(np.mean((arx.simulate(Yf, Uf, "free_run", n_initial=4)[4:] - Yf[4:]) ** 2, axis=0))
-    assert e_h[0] < 0.85 * e_a[0] and e_h[1] < 0.97 * e_a[1]
+        assert r["admissible"] == bool(np.all(np.isfinite(F)) and np.all(F <= (1 + SELECTION_TOLERANCE) * ref + 1e-15))
+    assert ch["cv_score"] == min(r["cv_score"] for r in tried.values() if r["admissible"])
+    # this record has candidates that win clearly on average (CV > 8 % lower) with b more than
+    # 1 % worse in one fold: refused
+    vetoed = [r for r in tried.values() if not r["admissible"] and r["cv_score"] < 0.92 * ch["cv_score"]]
+    assert vetoed and all(np.max(np.array(r["fold_nrmse"]) / ref) > 1 + SELECTION_TOLERANCE for r in vetoed)

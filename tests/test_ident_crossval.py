@@ -152,10 +152,9 @@ def test_common_start_scores_every_lag_from_the_same_measured_history():
 
 
 def test_never_worse_than_arx_on_every_output_in_every_fold():
-    """The admissibility bookkeeping of the rule: a candidate is admissible exactly when the paired
-    per-output test over the folds passes (computed here by hand: no fold more than 5 % worse than
-    the CV-chosen ARX, the mean log-ratio over the folds + 1 SE within 1 %); the ARX reference is the
-    lowest order within one standard error of the best ARX order."""
+    """The admissibility bookkeeping of the rule: a candidate is admissible exactly when its
+    held-block error is within 1 % of the CV-chosen ARX's in every fold (and finite); the ARX
+    reference is the lowest order within one standard error of the best ARX order."""
     rng = np.random.default_rng(1)
     u = _aprbs(rng, 1000, 1.5)
     y = _saturating(u, rng, 0.02)
@@ -165,12 +164,7 @@ def test_never_worse_than_arx_on_every_output_in_every_fold():
     E_ref = np.array(tried[f"lag {ref['lag']} [none]"]["fold_nrmse"])
     for row in tried.values():
         E = np.array(row["fold_nrmse"])
-        ok = bool(np.all(np.isfinite(E)))
-        if ok:
-            d = np.log(E / E_ref)
-            se = d.std(axis=0, ddof=1) / np.sqrt(len(d))
-            ok = bool(np.all(E <= 1.05 * E_ref + 1e-15) and np.all(d.mean(axis=0) + se <= np.log(1.01) + 1e-12))
-        assert row["admissible"] == ok
+        assert row["admissible"] == bool(np.all(np.isfinite(E)) and np.all(E <= E_ref * (1 + I.SELECTION_TOLERANCE) + 1e-15))
     assert tried[f"lag {ref['lag']} [none]"]["admissible"]
     chosen = tried[model.selection_["chosen"]]
     assert chosen["admissible"] and chosen["cv_score"] == min(r["cv_score"] for r in tried.values() if r["admissible"])

@@ -44,21 +44,14 @@ cross-validation"):
   same CV score with the 1-SE rule: the lowest order whose paired per-fold difference to the
   best order has a mean within one standard error (orders are nested, so "lowest" is the
   simplest). ``identify_log`` compares the HNFN with exactly this model.
-* **Never worse than ARX, in CV form** (:func:`admissible_errors`): a paired test per output
-  over the folds on d_k = log(candidate's held-block error / the reference's) in fold k. A
-  candidate is admissible only if, **on every output**, (a) no fold loses by more than
-  ``SELECTION_FOLD_CAP`` (5 %, the bound the default promises against ARX), and (b) the mean of
-  d_k over the folds plus ``SELECTION_SE`` standard errors of that mean (sample standard
-  deviation / √K) is at most log(1 + ``SELECTION_TOLERANCE``): with one standard error of
-  confidence, no output is worse than ARX by more than 1 % on average. A fold within 5 % no
-  longer vetoes a candidate whose other folds make up for it with margin; a candidate that
-  loses an output on average, whose per-fold ratios on an output scatter too widely to say, or
-  that loses by more than 5 % in any fold is refused. Every candidate within 1 % in every fold
-  (the rule before 2026-12-16, 16 UTC) passes (max_k d_k − mean ≥ one standard error for any K
-  values), and the reference itself is admissible, so the worst case is ARX. [choice, changed
-  after a validation number: without the standard error, (b) as mean ≤ log 1.01, the KVLCC2
-  zig-zag took a candidate whose r fold ratios were 0.99 / 1.00 / 1.03 / 0.98 and lost r by
-  20 % on validation; docs/benchmarks.md, "Identification: a paired per-output admissibility"]
+* **Never worse than ARX, in CV form** (:func:`admissible_errors`). A candidate is admissible
+  only if, **in every fold and on every output**, its held-block error is at most
+  (1 + ``SELECTION_TOLERANCE``) × the reference's. The reference itself is admissible, so the
+  worst case is ARX. [choice, measured 2026-12-16: a paired test per output over the folds
+  (no fold more than 5 % worse, the mean log-ratio — or the mean plus one standard error —
+  within 1 %) admits the candidates that win on average despite one fold, and lost the KVLCC2
+  zig-zag's r by 20 % (11 % with the standard error) on validation through the v it improved;
+  docs/benchmarks.md, "Identification: a paired per-output admissibility, measured and not kept"]
 * **Choice**: the admissible candidate with the lowest CV score.
 * **Final fit** (``CV_REFIT``): the chosen structure refitted on the whole estimation record
   of every experiment (sets 1 + 2, contiguous, each record on its own), with its simulation-
@@ -80,7 +73,7 @@ import numpy as np
 from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
-__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "SELECTION_FOLD_CAP", "SELECTION_SE",
+__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT",
            "admissible_errors", "blocked_folds", "select_cv", "reference_arx"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
@@ -99,28 +92,14 @@ _TRAINED_LABEL = {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulat
 CV_TRAIN_BUDGET = 150_000
 CV_REFIT = True          # the model returned: the chosen structure refitted on the whole estimation record (sets 1 + 2) [choice: measured 2026-12-16, docs/benchmarks.md]
 CV_MIN_PIECE = 20        # a training piece or held block shorter than this (samples) is not used
-# admissibility (admissible_errors): no fold and output worse than the reference by more than this
-# [choice: the issue's bound "never more than 5 % worse than ARX", asked of every held block]
-SELECTION_FOLD_CAP = 0.05
-# standard errors added to the per-output mean log-ratio in admissible_errors (b) [choice: one, as the
-# 1-SE rule of the ARX order]
-SELECTION_SE = 1.0
 
 
-def admissible_errors(E, E_ref, tol: float = SELECTION_TOLERANCE, cap: float = SELECTION_FOLD_CAP,
-                      n_se: float = SELECTION_SE) -> bool:
+def admissible_errors(E, E_ref, tol: float = SELECTION_TOLERANCE) -> bool:
     """Whether a candidate with held-block errors ``E`` (folds × outputs) is admissible against the
-    reference's ``E_ref`` (module docstring, "Never worse than ARX"): finite, and on every output
-    (a) every fold ≤ (1 + ``cap``) × the reference's and (b) with d = log(E / E_ref) per fold,
-    mean(d) + ``n_se`` × std(d, ddof=1) / √K ≤ log(1 + ``tol``)."""
+    reference's ``E_ref`` (module docstring, "Never worse than ARX"): finite and at most
+    (1 + ``tol``) × the reference's error in every fold and on every output."""
     E, R = np.asarray(E, dtype=float), np.asarray(E_ref, dtype=float)
-    if not np.all(np.isfinite(E)) or np.any(E > R * (1.0 + cap) + 1e-15):
-        return False
-    tiny = 1e-300  # an exact fit (error 0) of candidate and reference counts as a tie
-    d = np.log(np.maximum(E, tiny) / np.maximum(R, tiny))
-    K = d.shape[0]
-    se = d.std(axis=0, ddof=1) / np.sqrt(K) if K > 1 else np.zeros(d.shape[1])
-    return bool(np.all(d.mean(axis=0) + n_se * se <= np.log1p(tol) + 1e-12))
+    return bool(np.all(np.isfinite(E)) and np.all(E <= R * (1.0 + tol) + 1e-15))
 
 
 def blocked_folds(n1s: Sequence[int], n2s: Sequence[int], k: int = CV_FOLDS) -> list[dict]:
@@ -407,7 +386,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     ref_E = pool[(ref_key, zero, False)]
 
     def admissible(E):
-        """Never worse than the ARX reference: the paired per-output test over the folds."""
+        """Never worse than the ARX reference by more than the tolerance, on every output in every fold."""
         return admissible_errors(E, ref_E)
 
     # 3. greedy per output from the pure backbone, at every lag (and in every product family)
@@ -518,8 +497,6 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     lab = model.candidate_labels_
     model.selection_ = {
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
-        "admissibility": {"fold_cap": SELECTION_FOLD_CAP, "mean_log_ratio_max": float(np.log1p(SELECTION_TOLERANCE)),
-                          "n_se": SELECTION_SE},
         "fold_blocks": [{"train": f["train"], "held": f["held"]} for f in fl],
         "best": label(b), "chosen": label(chosen), "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
         "residual": {sm.output: (lab[i] if i else "none") + _TRAINED_LABEL[trained]
