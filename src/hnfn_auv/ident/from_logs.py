@@ -27,8 +27,8 @@ from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_CANDIDATES, CoupledId
 from hnfn_auv.ident.crossval import reference_arx, select_cv
 from hnfn_auv.ident.frols import product_pool
 from hnfn_auv.ident.logs import LogData, LogError, split_log
-from hnfn_auv.ident.metrics import (MODES, excitation_warnings, excursions, residual_correlations, rmse_per_channel,
-                                    stuck_predictions)
+from hnfn_auv.ident.metrics import (MODES, excitation_warnings, excursions, input_range_excursions, residual_correlations,
+                                    rmse_per_channel, stuck_predictions)
 
 __all__ = ["LogIdentResult", "log_identifier", "backbone_identifier", "identify_log", "split_experiments", "clip_bounds", "write_log_outputs", "LOG_HNFN", "LOG_CANDIDATES",
            "LOG_CANDIDATES_LOCAL_LINEAR", "LOCAL_LINEAR_RIDGE_FACTOR"]
@@ -337,6 +337,11 @@ def _diagnostics(model, sets, preds, names, k0) -> dict:
     Ue = np.vstack([p.U for p in sets["set1"] + sets["set2"]])
     Uv = np.vstack([p.U for p in sets["validation"]])
     out["warnings"] += excitation_warnings(Ue, Uv, sets["validation"][0].input_names)
+    out["inputs_outside_estimation_range"] = {}
+    for r, p in enumerate(sets["validation"]):
+        rec = p.source if len(sets["validation"]) == 1 else f"{r}:{p.source}"
+        out["inputs_outside_estimation_range"][rec], msgs = input_range_excursions(p.t, p.U, Ue, p.input_names)
+        out["warnings"] += [f"{m} ({rec})" for m in msgs]
     return out
 
 

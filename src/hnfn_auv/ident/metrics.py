@@ -32,6 +32,7 @@ __all__ = [
     "excursions",
     "stuck_predictions",
     "excitation_warnings",
+    "input_range_excursions",
 ]
 
 MODES = ("one_step", "sspm", "free_run")
@@ -224,3 +225,19 @@ def excitation_warnings(U_est: np.ndarray, U_val: np.ndarray, names: Sequence[st
             msgs.append(f"input {n!r} barely moves in the validation part (std {s_v:.3g} against {s_e:.3g} in the "
                         f"estimation part): the validation RMSE says little about its effect")
     return msgs
+
+
+def input_range_excursions(t: np.ndarray, U_val: np.ndarray, U_est: np.ndarray, names: Sequence[str]) -> tuple[dict, list[str]]:
+    """Validation inputs outside the range the estimation records span (per input: count, time of
+    the first, the estimation range; :func:`excursions`) and a warning for each input that leaves
+    it: a model fitted on the estimation records extrapolates there, and the validation error
+    there measures the extrapolation (e.g. the glider dive: 80 % of ARX's squared w error on its
+    validation part lies in the 42 samples of a climb whose motor power exceeds every estimation
+    sample; docs/benchmarks.md)."""
+    lo, hi = np.nanmin(U_est, axis=0), np.nanmax(U_est, axis=0)
+    ex = excursions(t, U_val, lo, hi, names)
+    msgs = [f"input {n!r} leaves its estimation range [{lo[j]:.4g}, {hi[j]:.4g}] in {ex[n]['count']} of {len(t)} validation "
+            f"samples, first at t = {ex[n]['first_time']:.6g}: the validation error there measures extrapolation"
+            for j, n in enumerate(names) if ex[n]["count"]]
+    return ex, msgs
+

@@ -1,0 +1,50 @@
+"""Validation inputs outside the estimation range are counted and flagged (``metrics.input_range_excursions``,
+``identify_log``'s diagnostics and warnings)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hnfn_auv.ident.from_logs import identify_log
+from hnfn_auv.ident.logs import LogData
+from hnfn_auv.ident.metrics import input_range_excursions
+
+
+def test_counts_and_first_time_of_inputs_beyond_the_estimation_range():
+    U_est = np.column_stack([np.linspace(-1, 1, 50), np.linspace(0, 6.3, 50)])
+    U_val = np.column_stack([np.linspace(-0.9, 0.9, 20), np.r_[np.full(12, 3.0), np.full(8, 8.8)]])
+    U_val[3, 0] = np.nan  # a missing sample is not an excursion
+    t = 100.0 + 8.0 * np.arange(20)
+    ex, msgs = input_range_excursions(t, U_val, U_est, ("batt", "mot"))
+    assert ex["batt"]["count"] == 0 and ex["batt"]["first_time"] is None
+    assert ex["mot"]["count"] == 8 and ex["mot"]["first_time"] == 100.0 + 8.0 * 12
+    assert ex["mot"]["training_range"] == [0.0, 6.3]
+    assert len(msgs) == 1 and "'mot'" in msgs[0] and "8 of 20" in msgs[0] and "t = 196" in msgs[0]
+    ex, msgs = input_range_excursions(t, U_est[:20], U_est, ("batt", "mot"))
+    assert msgs == [] and all(v["count"] == 0 for v in ex.values())
+
+
+def _log(u, source):
+    y = np.zeros(u.size)
+    for k in range(u.size - 1):
+        y[k + 1] = 0.7 * y[k] + 0.3 * u[k]
+    return LogData(source=source, t=np.arange(u.size) * 0.5, dt=0.5, input_names=("d",), output_names=("y",),
+                   U=u[:, None].copy(), Y=y[:, None].copy())
+
+
+def test_identify_log_reports_validation_inputs_beyond_the_estimation_range(monkeypatch):
+    from hnfn_auv.ident import crossval, from_logs
+
+    # the selection does not matter here: without its simulation-error training (fast)
+    monkeypatch.setattr(from_logs, "select_cv", lambda *a, **k: crossval.select_cv(*a, **{**k, "train": False}))
+    rng = np.random.default_rng(4)
+    u_est = np.repeat(rng.uniform(-1, 1, 24), 10)
+    u_est[:10], u_est[10:20] = -1.0, 1.0  # the estimation range is [-1, 1]
+    est = _log(u_est, "est.csv")
+    u_val = np.repeat(rng.uniform(-0.9, 0.9, 15), 10)
+    u_val[100:110] = 1.5  # beyond the estimation record's inputs
+    res = identify_log(est, validation=_log(u_val, "val.csv"))
+    d = res.metrics["diagnostics"]
+    assert d["inputs_outside_estimation_range"]["val.csv"]["d"]["count"] == 10
+    assert d["inputs_outside_estimation_range"]["val.csv"]["d"]["first_time"] == 50.0
+    assert any("'d' leaves its estimation range" in w and "(val.csv)" in w for w in d["warnings"])
