@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from hnfn_auv.ident.from_logs import identify_log
 from hnfn_auv.ident.logs import LogData
@@ -18,10 +19,16 @@ def test_counts_and_first_time_of_inputs_beyond_the_estimation_range():
     ex, msgs = input_range_excursions(t, U_val, U_est, ("batt", "mot"))
     assert ex["batt"]["count"] == 0 and ex["batt"]["first_time"] is None
     assert ex["mot"]["count"] == 8 and ex["mot"]["first_time"] == 100.0 + 8.0 * 12
-    assert ex["mot"]["training_range"] == [0.0, 6.3]
+    assert ex["mot"]["training_range"] == pytest.approx([-0.063, 6.363])  # widened by 1 % of the span
     assert len(msgs) == 1 and "'mot'" in msgs[0] and "8 of 20" in msgs[0] and "t = 196" in msgs[0]
     ex, msgs = input_range_excursions(t, U_est[:20], U_est, ("batt", "mot"))
     assert msgs == [] and all(v["count"] == 0 for v in ex.values())
+    # a hair past the edge (0.5 % of the span) is not flagged, 1.5 % is
+    U_val[:, 1] = 3.0
+    U_val[5, 1] = 6.3 + 0.005 * 6.3
+    assert input_range_excursions(t, U_val, U_est, ("batt", "mot"))[0]["mot"]["count"] == 0
+    U_val[5, 1] = 6.3 + 0.015 * 6.3
+    assert input_range_excursions(t, U_val, U_est, ("batt", "mot"))[0]["mot"]["count"] == 1
 
 
 def _log(u, source):

@@ -33,6 +33,7 @@ __all__ = [
     "stuck_predictions",
     "excitation_warnings",
     "input_range_excursions",
+    "INPUT_RANGE_MARGIN",
 ]
 
 MODES = ("one_step", "sspm", "free_run")
@@ -227,17 +228,24 @@ def excitation_warnings(U_est: np.ndarray, U_val: np.ndarray, names: Sequence[st
     return msgs
 
 
-def input_range_excursions(t: np.ndarray, U_val: np.ndarray, U_est: np.ndarray, names: Sequence[str]) -> tuple[dict, list[str]]:
-    """Validation inputs outside the range the estimation records span (per input: count, time of
-    the first, the estimation range; :func:`excursions`) and a warning for each input that leaves
-    it: a model fitted on the estimation records extrapolates there, and the validation error
-    there measures the extrapolation (e.g. the glider dive: 80 % of ARX's squared w error on its
-    validation part lies in the 42 samples of a climb whose motor power exceeds every estimation
-    sample; docs/benchmarks.md)."""
-    lo, hi = np.nanmin(U_est, axis=0), np.nanmax(U_est, axis=0)
-    ex = excursions(t, U_val, lo, hi, names)
-    msgs = [f"input {n!r} leaves its estimation range [{lo[j]:.4g}, {hi[j]:.4g}] in {ex[n]['count']} of {len(t)} validation "
-            f"samples, first at t = {ex[n]['first_time']:.6g}: the validation error there measures extrapolation"
-            for j, n in enumerate(names) if ex[n]["count"]]
-    return ex, msgs
+# a validation input counts as outside the estimation range when beyond its edge by more than this
+# fraction of the range's span [choice: a sample a hair past the edge (a test sinusoid of amplitude 1
+# against an APRBS that reached 0.999) is no extrapolation worth a warning]
+INPUT_RANGE_MARGIN = 0.01
 
+
+def input_range_excursions(t: np.ndarray, U_val: np.ndarray, U_est: np.ndarray, names: Sequence[str],
+                           margin: float = INPUT_RANGE_MARGIN) -> tuple[dict, list[str]]:
+    """Validation inputs outside the range the estimation records span, widened by ``margin`` × its
+    span on either side (per input: count, time of the first, the widened range; :func:`excursions`),
+    and a warning for each input that leaves it: a model fitted on the estimation records
+    extrapolates there, and the validation error there measures the extrapolation (e.g. the glider
+    dive: 80 % of ARX's squared w error on its validation part lies in the 42 samples of a climb
+    whose thruster command exceeds every estimation sample; docs/benchmarks.md)."""
+    lo, hi = np.nanmin(U_est, axis=0), np.nanmax(U_est, axis=0)
+    pad = margin * (hi - lo)
+    ex = excursions(t, U_val, lo - pad, hi + pad, names)
+    msgs = [f"input {n!r} leaves its estimation range [{lo[j]:.4g}, {hi[j]:.4g}] (by more than {100 * margin:g} % of its span) "
+            f"in {ex[n]['count']} of {len(t)} validation samples, first at t = {ex[n]['first_time']:.6g}: the validation error "
+            "there measures extrapolation" for j, n in enumerate(names) if ex[n]["count"]]
+    return ex, msgs
