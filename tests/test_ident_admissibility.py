@@ -68,7 +68,8 @@ def test_select_cv_chooses_among_the_every_fold_admissible_only():
         F = np.array(r["fold_nrmse"])
         assert r["admissible"] == bool(np.all(np.isfinite(F)) and np.all(F <= (1 + SELECTION_TOLERANCE) * ref + 1e-15))
     assert ch["cv_score"] == min(r["cv_score"] for r in tried.values() if r["admissible"])
-    # this record has candidates that win clearly on average (CV > 8 % lower) with b more than
-    # 1 % worse in one fold: refused
-    vetoed = [r for r in tried.values() if not r["admissible"] and r["cv_score"] < 0.92 * ch["cv_score"]]
+    # this record has candidates that win clearly on average (CV > 8 % below ARX's) with b more
+    # than 1 % worse in one fold: refused
+    arx_cv = tried["lag 1 [none,none]"]["cv_score"]
+    vetoed = [r for r in tried.values() if not r["admissible"] and r["cv_score"] < 0.92 * arx_cv]
     assert vetoed and all(np.max(np.array(r["fold_nrmse"]) / ref) > 1 + SELECTION_TOLERANCE for r in vetoed)
