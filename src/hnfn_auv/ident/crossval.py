@@ -48,9 +48,14 @@ cross-validation"):
   same CV score with the 1-SE rule: the lowest order whose paired per-fold difference to the
   best order has a mean within one standard error (orders are nested, so "lowest" is the
   simplest). ``identify_log`` compares the HNFN with exactly this model.
-* **Never worse than ARX, in CV form.** A candidate is admissible only if, **in every fold and
-  on every output**, its held-block error is at most (1 + ``SELECTION_TOLERANCE``) × the
-  reference's. The reference itself is admissible, so the worst case is ARX.
+* **Never worse than ARX, in CV form** (:func:`admissible_errors`). A candidate is admissible
+  only if, **in every fold and on every output**, its held-block error is at most
+  (1 + ``SELECTION_TOLERANCE``) × the reference's. The reference itself is admissible, so the
+  worst case is ARX. [choice, measured 2026-12-16: a paired test per output over the folds
+  (no fold more than 5 % worse, the mean log-ratio — or the mean plus one standard error —
+  within 1 %) admits the candidates that win on average despite one fold, and lost the KVLCC2
+  zig-zag's r by 20 % (11 % with the standard error) on validation through the v it improved;
+  docs/benchmarks.md, "Identification: a paired per-output admissibility, measured and not kept"]
 * **Choice**: the admissible candidate with the lowest CV score.
 * **Final fit** (``CV_REFIT``): the chosen structure refitted on the whole estimation record
   of every experiment (sets 1 + 2, contiguous, each record on its own), with its simulation-
@@ -72,8 +77,8 @@ import numpy as np
 from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
-__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP", "blocked_folds",
-           "select_cv", "reference_arx"]
+__all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
+           "admissible_errors", "blocked_folds", "select_cv", "reference_arx"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
@@ -100,6 +105,14 @@ _TRAINED_LABEL.update({CONTINUED + t: lab + " +continued" for t, lab in list(_TR
 CV_TRAIN_BUDGET = 150_000
 CV_REFIT = True          # the model returned: the chosen structure refitted on the whole estimation record (sets 1 + 2) [choice: measured 2026-12-16, docs/benchmarks.md]
 CV_MIN_PIECE = 20        # a training piece or held block shorter than this (samples) is not used
+
+
+def admissible_errors(E, E_ref, tol: float = SELECTION_TOLERANCE) -> bool:
+    """Whether a candidate with held-block errors ``E`` (folds × outputs) is admissible against the
+    reference's ``E_ref`` (module docstring, "Never worse than ARX"): finite and at most
+    (1 + ``tol``) × the reference's error in every fold and on every output."""
+    E, R = np.asarray(E, dtype=float), np.asarray(E_ref, dtype=float)
+    return bool(np.all(np.isfinite(E)) and np.all(E <= R * (1.0 + tol) + 1e-15))
 
 
 def blocked_folds(n1s: Sequence[int], n2s: Sequence[int], k: int = CV_FOLDS) -> list[dict]:
@@ -433,7 +446,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     def admissible(E):
         """Never worse than the ARX reference by more than the tolerance, on every output in every fold."""
-        return bool(np.all(np.isfinite(E)) and np.all(E <= ref_E * (1.0 + SELECTION_TOLERANCE) + 1e-15))
+        return admissible_errors(E, ref_E)
 
     # 3. greedy per output from the pure backbone, at every lag (and in every product family)
     for key, lg in fitted.items():
