@@ -11,6 +11,15 @@ X, Y, Z, N, 2 % noise. Times the least-squares stage and the output-error stage 
 the same record (least squares, orders chosen on a second part) as the baseline, and reports the
 coefficient errors.
 
+``plant``: is 0.9 × ARX attainable on our plant's records at all? The six-sub-model benchmark's
+records (``benchmarks/ident_auv.py --only auv``: the paper's excitation on the UNSW Canberra AUV,
+data sets 1 and 2 for estimation, the validation record in free run against the noise-free
+velocities from the same first 4 samples). Three models of the true structure: the true plant
+itself (the floor), the grey-box Fossen fit (``identify_fossen`` on sets 1 + 2, from the vehicle
+file's structure with every added-mass and damping coefficient 30 % off, alternately
+high and low: not the true values) and, beside them, ARX(4, 4) fitted on sets 1 + 2 (the baseline main's
+cross-validation chooses). Prints the free-run RMSE per channel and each ratio to ARX.
+
 ``real``: ``hnfn-auv identify-fossen`` on the Slocum glider dive and the KVLCC2 20/10 zig-zag with
 the start files in benchmarks/vehicles/ (HNFN and ARX on the same held-out last 20 %). DIR holds
 ``slocum_glider_kolumbo_2019/`` and ``kvlcc2_simman2008_free_running/`` (see docs/benchmarks.md for
@@ -122,17 +131,87 @@ def real(data_dir: Path, only: str | None = None) -> None:
             print(f"  {p.key:32s} start {p.start:10.4g} fitted {p.value:10.4g} se {p.se:9.2g}  {p.status}")
 
 
+def _plant_record(rec, name: str):
+    """A :class:`~hnfn_auv.ident.auv.AUVRecord` as a grey-box record: φ, θ and the six velocities
+    measured (positions and heading not logged)."""
+    from hnfn_auv.ident.greybox import GreyBoxRecord
+
+    Y = np.full((rec.t.size, 12), np.nan)
+    Y[:, 3:5] = rec.att_meas
+    Y[:, 6:12] = rec.nu_meas
+    return GreyBoxRecord(name, rec.t.copy(), rec.dt, rec.tau.copy(), Y)
+
+
+def plant(perturb: float = 0.3) -> dict:
+    from hnfn_auv.ident.arx import ARXModel
+    from hnfn_auv.ident.auv import simulate_auv_record
+    from hnfn_auv.ident.excitation import paper_excitation
+    from hnfn_auv.ident.greybox import free_run, identify_fossen
+    from hnfn_auv.ident.metrics import NU_NAMES, rmse
+    from hnfn_auv.vehicle import Vehicle, load_vehicle
+    from hnfn_auv.vehicle.schema import VehicleFile
+
+    truth = load_vehicle("unsw-canberra")
+    recs = {k: simulate_auv_record(truth, tau, 0.1, seed=i + 1) for i, (k, (t, tau)) in enumerate(paper_excitation(0).items())}
+    r1, r2, rv = recs["set1"], recs["set2"], recs["validation"]
+    base = truth.spec.model_dump(mode="python", exclude_none=True)
+    start = json.loads(json.dumps(base))
+    # every hydrodynamic coefficient 30 % off (alternating sign so no common scale recovers it)
+    # and the centre of buoyancy moved: the structure of the vehicle file, not its values
+    for i, (k, num) in enumerate(sorted({**start["added_mass"]["coefficients"], **start["damping"]["coefficients"]}.items())):
+        num["value"] *= 1.0 + (perturb if i % 2 == 0 else -perturb)
+    start_v = Vehicle(VehicleFile.model_validate(start))
+    k0 = 4
+    deg = np.array([1, 1, 1, 180 / np.pi, 180 / np.pi, 180 / np.pi])
+    out: dict = {}
+
+    def score(P):
+        return {n: float(rmse(rv.nu[k0:, j] * deg[j], P[k0:, j] * deg[j])) for j, n in enumerate(NU_NAMES)}
+
+    gv = _plant_record(rv, "validation")
+    out["true plant"] = score(free_run(truth, gv)[:, 6:12])
+    out["start file (perturbed)"] = score(free_run(start_v, gv)[:, 6:12])
+    t0 = time.perf_counter()
+    res = identify_fossen([_plant_record(r1, "set1"), _plant_record(r2, "set2")], start_v)
+    fit_s = time.perf_counter() - t0
+    out["grey-box Fossen fit"] = score(free_run(res.fitted, gv)[:, 6:12])
+    arx = ARXModel(4, 4).fit([r1.nu_meas, r2.nu_meas], [r1.tau, r2.tau])
+    out["ARX (4, 4)"] = score(arx.simulate(rv.nu_meas, rv.tau, "free_run", n_initial=k0))
+    print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load {os.getloadavg()[0]:.1f}; grey-box fit {fit_s:.1f} s")
+    print("| free run, RMSE (u, v, w m/s; p, q, r deg/s) | " + " | ".join(NU_NAMES) + " |")
+    print("|---|" + "---|" * len(NU_NAMES))
+    for name, row in out.items():
+        print(f"| {name} | " + " | ".join(f"{row[c]:.4g}" for c in NU_NAMES) + " |")
+    for name, row in out.items():
+        if name != "ARX (4, 4)":
+            print(f"| {name} / ARX | " + " | ".join(f"{row[c] / out['ARX (4, 4)'][c]:.3f}" for c in NU_NAMES) + " |")
+    for note in res.notes:
+        print(f"note: {note}")
+    for p in res.params:
+        print(f"  {p.key:32s} start {p.start:10.4g} fitted {p.value:10.4g} se {p.se:9.2g}  {p.status}")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="what", required=True)
     s = sub.add_parser("speed")
     s.add_argument("--minutes", type=float, default=10.0)
+    pl = sub.add_parser("plant")
+    pl.add_argument("--perturb", type=float, default=0.3, help="relative error of every start coefficient")
+    pl.add_argument("--json", type=Path, default=None)
     r = sub.add_parser("real")
     r.add_argument("--data-dir", type=Path, default=os.environ.get("HNFN_AUV_DATA"))
     r.add_argument("--only", choices=("glider", "kvlcc2"), default=None, help="run one of the two logs")
     a = ap.parse_args()
     if a.what == "speed":
         speed(a.minutes)
+    elif a.what == "plant":
+        res = plant(a.perturb)
+        if a.json:
+            from hnfn_auv.io import write_json
+
+            write_json(a.json, res)
     else:
         if a.data_dir is None:
             ap.error("give --data-dir or set HNFN_AUV_DATA")
