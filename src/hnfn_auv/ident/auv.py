@@ -45,6 +45,7 @@ __all__ = [
     "fit_auv_identifier",
     "arx_baseline",
     "AUV_CV_TRAIN",
+    "AUV_PRODUCTS",
     "simulate_auv_record",
     "default_n_s",
 ]
@@ -84,6 +85,14 @@ BACKBONE_Y_CLIP = 3.0
 # backbone extrapolates (a nonlinear correction is trusted only where there was data) [choice].
 BACKBONE_X_CLIP = 1.0
 AUX = {"phi": "p", "theta": "q"}
+# The attitude in the backbone family: roll and pitch propagated by the Euler-angle kinematics from
+# the model's own p̃, q̃, r̃ (between measurements; in free run from the first sample on), entering
+# the sub-models only through the bounded restoring terms of Fossen's g(η) (W − B and the moments of
+# r_G W − r_B B multiply exactly these) [choice: first principles, and measured on data sets 1 and 2
+# before any validation number (docs/benchmarks.md): φ integrated from p̃ alone is 4.1° RMS off on
+# set 2 (φ's own spread is 0.29°: the yaw rate's r tan θ term dominates φ̇ at this pitch), by the
+# kinematics 0.014°; a linear term in an integrated angle has no bound, these do]
+RESTORING = ("sin(phi)cos(theta)", "sin(theta)", "cos(phi)cos(theta)")
 
 # the paper's Table 4: (eta_w, eta_c) per sub-model
 TABLE4_RATES: dict[str, tuple[float, float]] = {
@@ -96,6 +105,18 @@ TABLE4_RATES: dict[str, tuple[float, float]] = {
 # identify_paper() (six fits) could not stay within 90 s, and it changed no choice: no trained
 # candidate was admissible]. ``fit_auv_identifier(..., train=True)`` turns it on.
 AUV_CV_TRAIN = False
+# The product backbones (the velocities' products at lag 0, forward-selected per sub-model) compete
+# in the six-sub-model identifier's cross-validation as in the log identifier's [choice: first
+# principles: Fossen's Coriolis/centripetal C(ν)ν and quadratic damping |ν|ν are exactly such
+# products, and the roll channel, which no input drives, is forced through them (u·r, v·w, ...);
+# decided before any validation number, the CV's every-fold admissibility decides per fit].
+AUV_PRODUCTS = True
+# The greedy search of the six-sub-model identifier's cross-validation also explores a path of
+# inadmissible steps and sweeps the six sub-models twice (``crossval.select_cv(explore=True)``)
+# [choice: the sub-models feed each other in free run — measured on data sets 1 and 2 only, the
+# roll sub-model with the restoring term lowers its CV error 3.6× but moves sway by 7 %, which the
+# sway sub-model can only answer once roll has changed; the choice stays the best admissible]
+AUV_CV_EXPLORE = True
 
 # off-line HNFN settings of every sub-model [choice]: at most five rules as in the paper.
 DEFAULT_HNFN: dict = {
@@ -115,7 +136,8 @@ HNFN_CANDIDATES: tuple[dict, ...] = (
 def auv_identifier(input_set: str | Mapping[str, Sequence[str]] = "paper", dt: float = 0.1, *, hnfn: Mapping | None = None,
                    rates: Mapping[str, tuple[float, float]] | None = None, eta_sigma: float = 0.0, increment: bool = True,
                    hnfn_per_output: Mapping[str, Mapping] | None = None, candidates: bool = True,
-                   backbone: bool = True, lags: int = 1, physics: bool = False) -> CoupledIdentifier:
+                   backbone: bool = True, lags: int = 1, physics: bool = False,
+                   products: Sequence[str] = (), attitude: bool | None = None) -> CoupledIdentifier:
     """The six-sub-model identifier (unfitted) for inputs (X, M, N) and outputs (u, v, w, p, q, r).
 
     ``input_set``: ``"paper"``, ``"paper-regressors"``, ``"extended"`` (ours) or a mapping. With
@@ -132,6 +154,12 @@ def auv_identifier(input_set: str | Mapping[str, Sequence[str]] = "paper", dt: f
     ``physics``: every sub-model also reads the products of the velocities it feeds back at
     lag 0 (``identifier.physics_terms``: ν_a ν_b and |ν_a| ν_a, Fossen's Coriolis and quadratic
     damping terms), in the backbone and in the residual HNFN.
+    ``attitude`` (backbone family, ``"paper"`` and ``"extended"``): the restoring terms
+    ``RESTORING`` of φ̃, θ̃ (propagated by the Euler kinematics, ``kinematics="euler"``) in every
+    sub-model's backbone (for ``"paper"`` outside the HNFN's premises); default: on for
+    ``"extended"``, off for ``"paper"``; ``"extended-noaux"`` is ``"extended"`` without them.
+    ``products`` (backbone family): further product regressors of every sub-model's backbone
+    (``frols.product_pool`` names, at lag 0; coefficients 0 until the selection gives them one).
     Use :func:`fit_auv_identifier` to choose the lags (blocked cross-validation over the estimation records).
     """
     input_set = resolve_input_set_name(input_set)
@@ -140,39 +168,48 @@ def auv_identifier(input_set: str | Mapping[str, Sequence[str]] = "paper", dt: f
         if input_set not in INPUT_SETS and not (backbone and input_set == "extended-noaux"):
             raise ValueError(f"input set: expected one of {sorted(INPUT_SETS)} or a mapping, got {input_set!r}")
         regs = INPUT_SETS.get(input_set, {})
-        if backbone and input_set == "extended":
-            regs = {o: AUV_INPUTS + NU_NAMES + ("phi", "theta") for o in NU_NAMES}
         if backbone and input_set == "extended-noaux":
+            input_set, attitude = "extended", False
+        if attitude and not (backbone and input_set in ("paper", "extended")):
+            raise ValueError("attitude: the restoring terms are part of the backbone family's 'paper' and 'extended' sets only")
+        if backbone and input_set in ("paper", "extended"):
+            attitude = (input_set == "extended") if attitude is None else bool(attitude)
             regs = {o: AUV_INPUTS + NU_NAMES for o in NU_NAMES}
         if backbone and input_set == "paper":
             # the paper's regressors are the HNFN's premises; the backbone reads every measured signal
             premises = {o: PAPER_INPUT_SET[o] for o in NU_NAMES}
-            regs = {o: AUV_INPUTS + NU_NAMES for o in NU_NAMES}
     else:
         regs = {k: tuple(v) for k, v in input_set.items()}
     if int(lags) < 1:
         raise ValueError(f"lags must be >= 1, got {lags}")
     if int(lags) > 1:
         regs = {o: lagged_regressors(r, int(lags), unlagged=tuple(AUX)) for o, r in regs.items()}
+    if attitude:  # (backbone-only terms: after the others)
+        regs = {o: tuple(r) + RESTORING for o, r in regs.items()}
     if physics:
         regs = {o: tuple(r) + physics_terms([v for v in NU_NAMES if v in r]) for o, r in regs.items()}
+    if products:
+        if not backbone:
+            raise ValueError("products: product regressors need the backbone family (backbone=True)")
+        regs = {o: tuple(r) + tuple(p for p in products if p not in r) for o, r in regs.items()}
     rates = {**TABLE4_RATES, **dict(rates or {})}
     if premises is not None:  # (a lagged premise exists only from lags 2 on)
         premises = {o: tuple(r for r in premises[o] if r in regs[o]) for o in NU_NAMES}
     subs = [SubModelSpec(o, regs[o], increment, rates[o][0], rates[o][1], eta_sigma, None if premises is None else premises[o])
             for o in NU_NAMES]
     used_aux = {a for r in regs.values() for a in r if a in AUX}
-    aux = {a: AUX[a] for a in ("phi", "theta") if a in used_aux}
+    euler = any(t in r for r in regs.values() for t in RESTORING)
+    aux = {a: AUX[a] for a in ("phi", "theta") if a in used_aux or euler}
     return CoupledIdentifier(AUV_INPUTS, NU_NAMES, subs, dt, aux=aux, hnfn={**DEFAULT_HNFN, **dict(hnfn or {})},
                              hnfn_per_output=hnfn_per_output,
                              hnfn_candidates=(RESIDUAL_CANDIDATES if backbone else HNFN_CANDIDATES) if candidates else None,
                              backbone=backbone, y_clip=BACKBONE_Y_CLIP if backbone else None,
-                             x_clip=BACKBONE_X_CLIP if backbone else 1.5)
+                             x_clip=BACKBONE_X_CLIP if backbone else 1.5, kinematics="euler" if euler else None)
 
 
 def fit_auv_identifier(input_set, rec1, rec2, dt: float = 0.1, *, hnfn: Mapping | None = None, candidates: bool = True,
                        backbone: bool = True, lags: Sequence[int] = LAG_RANGE, progress=None, physics: bool = False,
-                       train: bool | None = None) -> CoupledIdentifier:
+                       train: bool | None = None, products: bool | None = None) -> CoupledIdentifier:
     """Fit the six-sub-model identifier on the estimation records ``rec1`` + ``rec2`` (data sets 1
     and 2: separate experiments, never joined) with every choice made on them, never on validation.
 
@@ -190,6 +227,12 @@ def fit_auv_identifier(input_set, rec1, rec2, dt: float = 0.1, *, hnfn: Mapping 
     pure backbone (the paper's regressors in a linear model), so its choice is within the paper's
     structure. ``"extended"``: the ARX regressors with φ̃, θ̃ and without them compete; the
     reference is chosen among the variants without (exactly ARX(n, n)).
+    ``products`` (default ``AUV_PRODUCTS``, on; ``"paper"`` and ``"extended"`` only): the product
+    backbones compete in the same cross-validation as for a log (``crossval.select_cv``'s
+    product family: the backbone's ARX regressors plus the first 1..3 products of the velocities
+    (``frols.product_pool``: Coriolis, centripetal and quadratic-damping terms of Fossen's
+    equations) taken by forward selection per sub-model, under the same every-fold admissibility);
+    the variants with φ̃, θ̃ get none.
     ``physics=True`` (opt-in product regressors) keeps the single hold-out of data set 2
     (:func:`~hnfn_auv.ident.identifier.select_lags`), as ``identify_log`` does.
     Otherwise (``backbone=False``) the paper's HNFN alone, fitted on set 1 and selected on set 2.
@@ -197,39 +240,52 @@ def fit_auv_identifier(input_set, rec1, rec2, dt: float = 0.1, *, hnfn: Mapping 
     """
     from hnfn_auv.ident.crossval import CV_FOLDS, select_cv
 
+    from hnfn_auv.ident.frols import product_pool
+
     train = AUV_CV_TRAIN if train is None else bool(train)
+    products = AUV_PRODUCTS if products is None else bool(products)
 
     r1 = list(rec1) if isinstance(rec1, (list, tuple)) else [rec1]
     r2 = list(rec2) if isinstance(rec2, (list, tuple)) else [rec2]
     U1, Y1, U2, Y2 = [r.tau for r in r1], [r.nu_meas for r in r1], [r.tau for r in r2], [r.nu_meas for r in r2]
-    extended = resolve_input_set_name(input_set) == "extended"
+    name = resolve_input_set_name(input_set)
+    paired = backbone and name in ("paper", "extended")
 
-    def make(k):
-        if extended:  # k = (lag, with φ̃, θ̃)
-            return auv_identifier("extended" if k[1] else "extended-noaux", dt, hnfn=hnfn, candidates=candidates, lags=k[0],
-                                  physics=physics)
+    def make(k, products=(), attitude=None):
+        if paired:
+            return auv_identifier(name, dt, hnfn=hnfn, candidates=candidates, lags=k, physics=physics, products=products,
+                                  attitude=attitude)
         return auv_identifier(input_set, dt, hnfn=hnfn, candidates=candidates, backbone=backbone, lags=k, physics=backbone and physics)
 
     if not backbone:
         m = make(1)
         return m.fit(U1, Y1, [aux_of(m, r) for r in r1], U2, Y2, [aux_of(m, r) for r in r2])
-    # the extended family without φ̃, θ̃ (exactly the ARX regressors) competes too: integrating the
-    # attitude in free run can cost more than it brings [choice]
-    keys = [(n, a) for a in (True, False) for n in lags] if extended else list(lags)
+    keys = list(lags)
     if physics:
         A1, A2 = (lambda m: [aux_of(m, r) for r in r1]), (lambda m: [aux_of(m, r) for r in r2])
-        model, _ = select_lags(make, U1, Y1, A1, U2, Y2, A2, keys, progress,
-                               key_of_order=(lambda n: (n, False)) if extended else None)
+        model, _ = select_lags(make, U1, Y1, A1, U2, Y2, A2, keys, progress)
         return model
+    # "paper" and "extended": the plain family (backbone + residual HNFN) on the ARX regressors;
+    # the product family adds the attitude's restoring terms (``RESTORING``, the Euler kinematics)
+    # and the velocities' products to every sub-model's candidate pool, taken by forward selection
+    # per sub-model [choice: first principles (Fossen's g(η), C(ν)ν, |ν|ν); the cross-validation
+    # decides per sub-model and the ARX option stays in every sub-model's options]
+    pool = product_pool(NU_NAMES)  # products of the outputs only, as identify_log's
+    def make_products(k):
+        m = make(k, pool, attitude=True)
+        m.option_lags = True  # each sub-model's linear part also at the lower lags (crossval.product_options)
+        return m
+
+    with_products = make_products if products and paired else None
+    make_plain = (lambda k: make(k, attitude=False)) if paired else make
     recs = r1 + r2
     # each estimation record cut into CV_FOLDS equal blocks: its first CV_FOLDS − 1 as "set 1", the
     # last as "set 2" of select_cv (the folds are the same either way; no record is joined to another)
     cut = [int(round(r.t.size * (CV_FOLDS - 1) / CV_FOLDS)) for r in recs]
     Ua, Ya = [r.tau[:c] for r, c in zip(recs, cut)], [r.nu_meas[:c] for r, c in zip(recs, cut)]
     Ub, Yb = [r.tau[c:] for r, c in zip(recs, cut)], [r.nu_meas[c:] for r, c in zip(recs, cut)]
-    model, _ = select_cv(make, Ua, Ya, Ub, Yb, keys, progress, aux=lambda m: [aux_of(m, r) for r in recs],
-                         lag_of=(lambda k: int(k[0])) if extended else int,
-                         arx_keys=[k for k in keys if not k[1]] if extended else None, train=train)
+    model, _ = select_cv(make_plain, Ua, Ya, Ub, Yb, keys, progress, aux=lambda m: [aux_of(m, r) for r in recs],
+                         train=train, products=with_products, explore=AUV_CV_EXPLORE)
     return model
 
 

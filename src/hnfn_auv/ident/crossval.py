@@ -172,7 +172,7 @@ class _Lag:
 
 def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, progress=None, folds: int = CV_FOLDS,
               refit: bool | None = None, products: Callable | None = None, *, aux: Callable | None = None,
-              lag_of: Callable | None = None, arx_keys: Sequence | None = None, train: bool = True):
+              lag_of: Callable | None = None, arx_keys: Sequence | None = None, train: bool = True, explore: bool = False):
     """Choose the structure of the backbone family by blocked cross-validation (module docstring).
 
     ``factory(n)`` makes an unfitted backbone-family identifier of lag n; ``U1, Y1, U2, Y2`` are
@@ -188,12 +188,19 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     ``lags`` may be structure keys other than the lag (``lag_of(key)`` is the lag, default
     ``int``); ``arx_keys``: the keys whose pure backbone is ARX(n, n), among which the reference
     is chosen (default: every key). ``train=False``: no simulation-error training in the
-    selection (the candidates as fitted; a caller whose time budget does not allow it)."""
+    selection (the candidates as fitted; a caller whose time budget does not allow it).
+    ``explore`` (the six-sub-model identifier, ``auv.fit_auv_identifier``): in the product
+    families the greedy search also follows a path whose steps need not be admissible, sweeping
+    the outputs twice (a step in one sub-model changes what the others see in free run, so a
+    coupled model can need two steps together); the choice is the best admissible candidate
+    visited if its per-fold scores beat the ARX reference's by more than one standard error of the
+    paired difference (the 1-SE rule of the orders, toward the simpler model), else ARX (more
+    candidates are searched, so a gain within the folds' scatter is not taken)."""
     from hnfn_auv.hnfn.model import _one_blas_thread
 
     with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
         return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products, aux, lag_of or int, arx_keys,
-                          train)
+                          train, explore)
 
 
 PRODUCT_KEY = "products"  # the key (n, PRODUCT_KEY) of the product-backbone family of lag n
@@ -216,39 +223,66 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
     from hnfn_auv.ident.arx import lstsq_scaled
     from hnfn_auv.ident.frols import forward_select
 
-    options, terms = [], []
+    # ``m.option_lags`` (the six-sub-model identifier's product family, ``auv.fit_auv_identifier``):
+    # every sub-model also gets the same options with its linear part at each lower lag (its
+    # columns of lag >= L dropped), so one sub-model may keep few lags while another keeps many;
+    # every block of options has the same layout (a short forward selection padded with its last
+    # option) so that an option index means the same in every sub-model [choice]
+    lag_variants = bool(getattr(m, "option_lags", False))
+    n_lag = m.max_lag + 1
+    block = 1 + FROLS_MAX_TERMS * len(FROLS_RIDGES)
+    options, terms, opt_terms = [], [], []
     for j, sm in enumerate(m.submodels):
         X, y = m._pairs(j, recs)
         prod = m._product_mask(j)
-        lin = np.flatnonzero(~prod)
         pidx = np.flatnonzero(prod)
         one = np.ones((X.shape[0], 1))
-        order, _ = forward_select(np.column_stack([X[:, lin], one]), X[:, pidx], y, FROLS_MAX_TERMS)
-        opts = [(m.models_[j], m.lin_[j].copy())]
-        for t in range(1, len(order) + 1):
-            cols = np.concatenate([lin, pidx[order[:t]]])
-            A = np.column_stack([X[:, cols], one])
-            for ridge in FROLS_RIDGES:
-                if ridge is None:
-                    th = lstsq_scaled(A, y[:, None])[:, 0]
-                else:  # the product terms shrunk (the linear part at the backbone's numerical ridge)
-                    lam = np.full(A.shape[1], LINEAR_RIDGE)
-                    lam[len(lin):-1] = ridge
-                    th = _ridge_solve(A, y, lam)
+        col_lag = np.array([lag if kind <= 1 else 0 for kind, _, lag in m._regs[j]])
+        opts, o_terms = [], []
+        for L in ([n_lag] + list(range(n_lag - 1, 0, -1)) if lag_variants else [n_lag]):
+            lin = np.flatnonzero(~prod & (col_lag < L))
+            order, _ = forward_select(np.column_stack([X[:, lin], one]), X[:, pidx], y, FROLS_MAX_TERMS)
+            if L == n_lag:
+                opts.append((m.models_[j], m.lin_[j].copy()))
+                terms.append([sm.regressors[i] for i in pidx[order]])
+            else:  # the linear backbone of lag L (least squares on its columns)
                 v = np.zeros(X.shape[1] + 1)
-                v[0] = th[-1]
-                v[1:][cols] = th[:-1]
+                th = lstsq_scaled(np.column_stack([X[:, lin], one]), y[:, None])[:, 0]
+                v[0], v[1:][lin] = th[-1], th[:-1]
                 opts.append((m.models_[j], v))
+            o_terms.append([])
+            for t in range(1, len(order) + 1):
+                cols = np.concatenate([lin, pidx[order[:t]]])
+                A = np.column_stack([X[:, cols], one])
+                for ridge in FROLS_RIDGES:
+                    if ridge is None:
+                        th = lstsq_scaled(A, y[:, None])[:, 0]
+                    else:  # the product terms shrunk (the linear part at the backbone's numerical ridge)
+                        lam = np.full(A.shape[1], LINEAR_RIDGE)
+                        lam[len(lin):-1] = ridge
+                        th = _ridge_solve(A, y, lam)
+                    v = np.zeros(X.shape[1] + 1)
+                    v[0] = th[-1]
+                    v[1:][cols] = th[:-1]
+                    opts.append((m.models_[j], v))
+                    o_terms.append([sm.regressors[i] for i in pidx[order[:t]]])
+            while lag_variants and len(opts) % block:
+                opts.append(opts[-1])
+                o_terms.append(o_terms[-1])
         options.append(opts)
-        terms.append([sm.regressors[i] for i in pidx[order]])
-    m.candidate_labels_ = ["none"] + [f"products:{t}" + ("" if r is None else f" ridge {r:g}")
-                                      for t in range(1, FROLS_MAX_TERMS + 1) for r in FROLS_RIDGES]
+        opt_terms.append(o_terms)
+    labels = ["none"] + [f"products:{t}" + ("" if r is None else f" ridge {r:g}")
+                         for t in range(1, FROLS_MAX_TERMS + 1) for r in FROLS_RIDGES]
+    if lag_variants:
+        labels += [f"lag {L}" + ("" if lab == "none" else " " + lab) for L in range(n_lag - 1, 0, -1) for lab in labels[:block]]
+        m.option_terms_ = opt_terms
+    m.candidate_labels_ = labels
     m.product_terms_ = terms
     return options, terms
 
 
 def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=None, aux=None, lag_of=int, arx_keys=None,
-               train=True):
+               train=True, explore=False):
     from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
@@ -376,20 +410,26 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         return bool(np.all(np.isfinite(E)) and np.all(E <= ref_E * (1.0 + SELECTION_TOLERANCE) + 1e-15))
 
     # 3. greedy per output from the pure backbone, at every lag (and in every product family)
+    #    (``explore``, product families: also a path whose steps need not be admissible, with two
+    #    passes over the outputs; the choice below is still the best admissible candidate visited)
     for key, lg in fitted.items():
         say(f"lag {key}: residual options scored on the held blocks")
-        cur = zero
-        cur_sc = summary(add(key, cur))[0]
-        for j in range(n_sub):
-            best = None
-            for i in range(1, lg.n_opt[j]):
-                c = cur[:j] + (i,) + cur[j + 1:]
-                E = add(key, c)
-                sc = summary(E)[0]
-                if admissible(E) and sc < cur_sc:
-                    best, cur_sc = c, sc
-            if best is not None:
-                cur = best
+        for need_admissible in ((True, False) if explore and _is_product(key) else (True,)):
+            cur = zero
+            cur_sc = summary(add(key, cur))[0]
+            for sweep in range(1 if need_admissible else 2):
+                for j in range(n_sub):
+                    best = None
+                    for i in range(0 if sweep else 1, lg.n_opt[j]):
+                        c = cur[:j] + (i,) + cur[j + 1:]
+                        if c == cur:
+                            continue
+                        E = add(key, c)
+                        sc = summary(E)[0]
+                        if (admissible(E) or not need_admissible) and sc < cur_sc:
+                            best, cur_sc = c, sc
+                    if best is not None:
+                        cur = best
     # 4. simulation-error training: (a) the best candidates as fitted and the best pure backbone
     #    after the short training; (b) every candidate of the search after the whole schedule,
     #    the best pure backbone first, then feed by feed, within the compute budget
@@ -447,6 +487,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     ok = [k for k in pool if admissible(pool[k])]
     b = min(ok, key=lambda k: rows[k][0])
     chosen = b
+    ref_k = (ref_key, zero, False)
+    if explore and b != ref_k:  # (explore) a candidate other than ARX must beat it by more than one standard error
+        d = rows[b][1] - rows[ref_k][1]
+        se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
+        if not float(np.mean(d)) < -se:
+            chosen = ref_k
 
     def label(k):
         key, combo, trained = k
@@ -490,7 +536,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
     }
-    if prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
+    if prod_fam and hasattr(model, "option_terms_"):  # (options with lag variants: the terms of each option)
+        model.selection_["products"] = {sm.output: list(t[i]) for sm, t, i in zip(model.submodels, model.option_terms_, combo)}
+    elif prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
         nr = len(FROLS_RIDGES)
         model.selection_["products"] = {sm.output: list(t[:(i - 1) // nr + 1 if i else 0])
                                         for sm, t, i in zip(model.submodels, model.product_terms_, combo)}

@@ -6,7 +6,11 @@ One MISO :class:`~hnfn_auv.hnfn.HNFNRegressor` per predicted output. Regressors 
 - an output name (``"u"``): the SSPM-fed output ũ(k) (measured when available, else predicted by
   its own sub-model); ``"u@1"`` at k−1;
 - an auxiliary state (``"theta"``) declared in ``aux`` as the integral of an output
-  (θ̃(k+1) = θ̃(k) + dt q̃(k) unless θ is measured) [choice; the extended pitch set].
+  (θ̃(k+1) = θ̃(k) + dt q̃(k) unless θ is measured) [choice; the extended pitch set]; with
+  ``kinematics="euler"`` the roll and pitch angles are propagated instead by the Euler-angle
+  kinematics from the model's own p̃, q̃, r̃ (``kernels.propagate_euler``);
+- a bounded function of aux states: ``"sin(theta)"``, ``"cos(phi)"``, ``"sin(phi)cos(theta)"``,
+  ``"cos(phi)cos(theta)"`` (the restoring terms of Fossen's g(η)), at lag 0.
 
 Training (``fit``): every sub-model is trained series-parallel (one-step, regressors from the
 measurements) by the HNFN's own three-stage procedure: entropy structure + BP on data set 1, DE
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -34,8 +39,16 @@ __all__ = ["SubModelSpec", "CoupledIdentifier", "OnlineIdentifier", "FORMAT_VERS
            "LAG_RANGE", "physics_terms"]
 
 # version 1 files without 'linear' / 'backbone' fields load as the HNFN-only family; version 2 adds
-# the sub-models' 'premises' (written only by models that have them)
-FORMAT_VERSION = 2
+# the sub-models' 'premises' (written only by models that have them); version 3 the aux states'
+# 'kinematics' (written only by models that propagate them by the Euler kinematics)
+FORMAT_VERSION = 3
+KINEMATICS = (None, "euler")
+_AUX_FUNC = re.compile(r"^(sin|cos)\((\w+)\)(?:cos\((\w+)\))?$")
+
+
+def _backbone_only(name: str) -> bool:
+    """Product terms and functions of aux states: they enter the linear backbone only."""
+    return "*" in name or bool(_AUX_FUNC.match(name))
 
 
 @dataclass
@@ -61,15 +74,29 @@ class SubModelSpec:
             raise ValueError(f"sub-model {self.output!r}: a regressor is listed twice in {self.regressors}")
         if self.premises is not None:
             self.premises = tuple(self.premises)
-            bad = [p for p in self.premises if p not in self.regressors or "*" in p]
+            bad = [p for p in self.premises if p not in self.regressors or _backbone_only(p)]
             if bad or not self.premises or len(set(self.premises)) != len(self.premises):
                 raise ValueError(f"sub-model {self.output!r}: premises {self.premises} must be distinct, non-empty, among "
-                                 f"its regressors and not product terms (unknown or products: {bad})")
+                                 f"its regressors and not product terms or aux functions (unknown or products: {bad})")
             rest = [r for r in self.regressors if r not in self.premises]
-            self.regressors = self.premises + tuple(r for r in rest if "*" not in r) + tuple(r for r in rest if "*" in r)
+            self.regressors = (self.premises + tuple(r for r in rest if not _backbone_only(r))
+                               + tuple(r for r in rest if _backbone_only(r)))
         for name in ("eta_w", "eta_c", "eta_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"sub-model {self.output!r}: {name} must be >= 0, got {getattr(self, name)}")
+
+
+def aux_function(A: np.ndarray, idx: int, code: int) -> np.ndarray:
+    """The regressor (KIND_AUX_FUNCTION, idx, code) of aux samples ``A`` (n, n_aux): the function
+    of ``kernels.sub_regressors`` (the same formulas, vectorised)."""
+    a = A[:, idx]
+    if code == K.AUX_SIN:
+        return np.sin(a)
+    if code == K.AUX_COS:
+        return np.cos(a)
+    if code >= K.AUX_COS_COS:
+        return np.cos(a) * np.cos(A[:, code - K.AUX_COS_COS])
+    return np.sin(a) * np.cos(A[:, code - K.AUX_SIN_COS])
 
 
 def _parse_regressor(name: str) -> tuple[str, int]:
@@ -102,7 +129,7 @@ class CoupledIdentifier:
     def __init__(self, input_names: Sequence[str], output_names: Sequence[str], submodels: Sequence[SubModelSpec], dt: float,
                  aux: Mapping[str, str] | None = None, hnfn: Mapping | None = None, hnfn_per_output: Mapping[str, Mapping] | None = None,
                  guarded: bool = True, margin: float = 0.5, pairs_only: bool = True, x_clip: float = 1.5, hnfn_candidates: Sequence[Mapping] | None = None,
-                 backbone: bool = False, y_clip: float | None = None):
+                 backbone: bool = False, y_clip: float | None = None, kinematics: str | None = None):
         self.input_names = tuple(input_names)
         self.output_names = tuple(output_names)
         self.aux = dict(aux or {})
@@ -123,6 +150,14 @@ class CoupledIdentifier:
         for a, src in self.aux.items():
             if src not in self.output_names:
                 raise ValueError(f"identifier: aux {a!r} integrates {src!r}, which is not an output ({self.output_names})")
+        if kinematics not in KINEMATICS:
+            raise ValueError(f"identifier: kinematics must be one of {KINEMATICS}, got {kinematics!r}")
+        self.kinematics = kinematics
+        if kinematics == "euler":
+            srcs = list(self.aux.values())
+            if sorted(srcs) != ["p", "q"] or "r" not in self.output_names:
+                raise ValueError("identifier: kinematics='euler' needs two aux states (roll and pitch) integrating the "
+                                 f"outputs 'p' and 'q', and an output 'r'; got aux {self.aux}, outputs {self.output_names}")
         by_out = {s.output: s for s in submodels}
         if len(by_out) != len(submodels):
             raise ValueError("identifier: an output has more than one sub-model")
@@ -135,6 +170,10 @@ class CoupledIdentifier:
             for r in sm.regressors:
                 if "*" in r:
                     table.append(self._product(sm.output, r))
+                    continue
+                fm = _AUX_FUNC.match(r)
+                if fm:
+                    table.append(self._aux_function(sm.output, r, fm))
                     continue
                 base, lag = _parse_regressor(r)
                 if base in self.input_names:
@@ -152,9 +191,11 @@ class CoupledIdentifier:
         for sm, t in zip(self.submodels, self._regs):
             kinds = [k >= K.KIND_PRODUCT for k, _, _ in t]
             if any(kinds) and kinds != sorted(kinds):
-                raise ValueError(f"sub-model {sm.output!r}: product regressors must come after all others in {sm.regressors}")
+                raise ValueError(f"sub-model {sm.output!r}: product regressors and aux functions must come after all others "
+                                 f"in {sm.regressors}")
             if any(kinds) and not backbone:
-                raise ValueError(f"sub-model {sm.output!r}: product regressors need the backbone family (backbone=True)")
+                raise ValueError(f"sub-model {sm.output!r}: product regressors and aux functions need the backbone family "
+                                 "(backbone=True)")
         # the HNFN of sub-model j reads its first n_hnfn_[j] regressors (its premises); the others
         # (products, regressors outside the premises) enter the backbone only
         self.n_hnfn_ = [len(sm.premises) if sm.premises is not None else sum(k < K.KIND_PRODUCT for k, _, _ in t)
@@ -162,11 +203,26 @@ class CoupledIdentifier:
         if not backbone and any(sm.premises is not None for sm in self.submodels):
             raise ValueError("identifier: premises (regressors the HNFN does not read) need the backbone family (backbone=True)")
         self.prod_range_: list[np.ndarray] = [np.zeros((sum(k >= K.KIND_PRODUCT for k, _, _ in t), 2)) for t in self._regs]
-        # products keep their second factor in the lag slot; they are at lag 0
+        # products keep their second factor in the lag slot, aux states their function; they are at lag 0
         self.max_lag = max((l for t in self._regs for k, _, l in t if k < K.KIND_PRODUCT), default=0)
+        if kinematics == "euler":  # the kinematics read ỹ(k−1): the history holds at least two samples
+            self.max_lag = max(self.max_lag, 1)
         self.models_: list | None = None
         self.lin_: list[np.ndarray] | None = None  # per sub-model [lin0, coef of each regressor] (raw units)
         self.guard_count_ = 0
+
+    def _aux_function(self, output: str, name: str, fm) -> tuple[int, int, int]:
+        """``"sin(a)"``, ``"cos(a)"``, ``"sin(a)cos(b)"``, ``"cos(a)cos(b)"`` of aux states a, b at
+        lag 0, as (KIND_AUX_FUNCTION, index of a, function code); like a product term it enters the
+        backbone only (within its training range) and comes after the other regressors."""
+        fn, a, b = fm.group(1), fm.group(2), fm.group(3)
+        names = list(self.aux)
+        bad = [x for x in (a, b) if x is not None and x not in names]
+        if bad:
+            raise ValueError(f"sub-model {output!r}: regressor {name!r}: {bad[0]!r} is not an aux state {tuple(names)}")
+        if b is None:
+            return (K.KIND_AUX_FUNCTION, names.index(a), K.AUX_SIN if fn == "sin" else K.AUX_COS)
+        return (K.KIND_AUX_FUNCTION, names.index(a), (K.AUX_SIN_COS if fn == "sin" else K.AUX_COS_COS) + names.index(b))
 
     def _product(self, output: str, name: str) -> tuple[int, int, int]:
         """``"a*b"`` (a(k) b(k)) or ``"|a|*b"`` (|a(k)| b(k)) at lag 0, as (kind, index of a, index
@@ -239,6 +295,9 @@ class CoupledIdentifier:
             if kind in (K.KIND_UU_PRODUCT, K.KIND_ABS_UU_PRODUCT, K.KIND_YU_PRODUCT):
                 first = Yr[ks, idx] if kind == K.KIND_YU_PRODUCT else U[ks, idx]
                 cols.append((np.abs(first) if kind == K.KIND_ABS_UU_PRODUCT else first) * U[ks, lag])
+                continue
+            if kind == K.KIND_AUX_FUNCTION:
+                cols.append(aux_function(A[ks], idx, lag))
                 continue
             src = U if kind == K.KIND_INPUT else Yr if kind == K.KIND_OUTPUT else A
             cols.append(src[ks - lag, idx])
@@ -696,7 +755,11 @@ class CoupledIdentifier:
         self._cf = np.ascontiguousarray(np.concatenate(cs))
         self._sf = np.ascontiguousarray(np.concatenate(ss))
         self._wf = np.ascontiguousarray(np.concatenate(ws))
-        self._aux_src = np.array([self.output_names.index(s) for s in self.aux.values()], dtype=np.int64)
+        src = [self.output_names.index(s) for s in self.aux.values()]
+        if self.kinematics == "euler":
+            srcs = list(self.aux.values())
+            src += [K.KIN_EULER, srcs.index("p"), srcs.index("q")] + [self.output_names.index(n) for n in ("p", "q", "r")]
+        self._aux_src = np.array(src, dtype=np.int64)
 
     def _unpack(self) -> None:
         """Write the (adapted) flat arrays back into the sub-model objects."""
@@ -829,10 +892,12 @@ class CoupledIdentifier:
         self._unpack()
         return {
             # version 2 only where it is needed (premises), so that older readers keep reading the rest
-            **json_document("CoupledIdentifier", FORMAT_VERSION if any(sm.premises is not None for sm in self.submodels) else 1, {}),
+            **json_document("CoupledIdentifier", 3 if self.kinematics else 2 if any(sm.premises is not None for sm in self.submodels)
+                            else 1, {}),
             "input_names": list(self.input_names),
             "output_names": list(self.output_names),
             "aux": dict(self.aux),
+            **({"kinematics": self.kinematics} if self.kinematics else {}),
             "dt": self.dt,
             "guarded": self.guarded,
             "margin": self.margin,
@@ -866,7 +931,7 @@ class CoupledIdentifier:
             obj = cls(d["input_names"], d["output_names"], subs, d["dt"], aux=d.get("aux"), hnfn=d.get("hnfn"),
                       hnfn_per_output=d.get("hnfn_per_output"), guarded=d.get("guarded", True), margin=d.get("margin", 0.5), pairs_only=d.get("pairs_only", True),
                       x_clip=d.get("x_clip", 1.5), hnfn_candidates=d.get("hnfn_candidates"), backbone=d.get("backbone", False),
-                      y_clip=d.get("y_clip"))
+                      y_clip=d.get("y_clip"), kinematics=d.get("kinematics"))
             obj.models_ = [HNFNRegressor.from_dict(s["model"], source=f"{source}: sub-model {s['output']!r}") for s in d["submodels"]]
             obj.lin_ = []
             for s, sm in zip(d["submodels"], subs):

@@ -20,7 +20,12 @@ Flat layout (all C-contiguous)
                           inside ±y_clip (normalised) of its own fed-back regressor's training range
                           (if it has one), a divergence guard; 0 disables each.
 ``RI (n_reg, 3) int64``   [kind (0 input, 1 output, 2 auxiliary, 3 product ỹ_a ỹ_b, 4 |ỹ_a| ỹ_b), index, lag
-                          (for 3 and 4: index a, and b in the lag slot; both outputs at lag 0)]
+                          (for 3 and 4: index a, and b in the lag slot; both outputs at lag 0; 5–7 the
+                          same of inputs / output × input; 8 a function of aux state a, its code in
+                          the lag slot: ``AUX_SIN`` sin ã_a, ``AUX_COS`` cos ã_a, ``AUX_SIN_COS`` + b
+                          sin ã_a cos ã_b, ``AUX_COS_COS`` + b cos ã_a cos ã_b: the restoring terms of
+                          Fossen's g(η); like the products (kinds ≥ 3) it enters the backbone only,
+                          within its training range)]
 ``RF (n_reg, 3) float64`` [x_offset, x_scale, lin] (normalised x = (raw − offset) / scale; lin = the
                           coefficient of the raw, unclipped regressor in the linear backbone)
 
@@ -34,6 +39,10 @@ With increment = 1 the sub-model predicts y(k+1) − ỹ(k) instead of y(k+1) [c
 
 State (``ST``) arrays, owned by the caller and updated in place:
 ``hy (L, ny)`` ỹ history (row 0 = ỹ(k)), ``hm (L, ny)`` 1.0 where that entry was measured, ``hu (L, nu)`` input history, ``aux (na,)`` ã(k),
+``aux_src``: per aux state the output it integrates (ã(k) = ã(k−1) + dt ỹ_src(k−1)); with
+``KIN_EULER`` appended, followed by [aux index of φ, of θ, output index of p, q, r], φ and θ are
+propagated instead by the Euler-angle kinematics φ̇ = p + (q sin φ + r cos φ) tan θ,
+θ̇ = q cos φ − r sin φ (Fossen 2021, eq. 2.29), Heun's rule over [k−1, k] from ỹ(k−1) and ỹ(k),
 ``xprev (n_sub, Nmax)`` the normalised regressors of the last prediction, ``base (n_sub,)`` the
 ỹ(k) the increments were added to, ``bmeas (n_sub,)`` 1.0 if that ỹ(k) was measured, ``pred (ny,)`` ŷ(k+1), ``sens (ny, nu)`` dŷ(k+1)/du(k):
 the derivative of exactly what ``pred`` computes (backbone coefficient plus the HNFN's gradient,
@@ -51,7 +60,7 @@ from hnfn_auv.hnfn.kernels import _bp_update_ws, _input_gradient_ws, forward_cor
 # composition by other kernels but are not public API: :class:`hnfn_auv.ident.identifier.CoupledIdentifier`
 # is the named structure around them.
 __all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "KIND_UU_PRODUCT", "KIND_ABS_UU_PRODUCT",
-           "KIND_YU_PRODUCT", "SI_COLUMNS"]
+           "KIND_YU_PRODUCT", "KIND_AUX_FUNCTION", "SI_COLUMNS"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
 
@@ -63,6 +72,13 @@ KIND_ABS_PRODUCT = 4  # |ỹ_idx(k)| · ỹ_lag(k)
 KIND_UU_PRODUCT = 5   # u_idx(k) · u_lag(k): a product of two inputs at lag 0
 KIND_ABS_UU_PRODUCT = 6  # |u_idx(k)| · u_lag(k)
 KIND_YU_PRODUCT = 7   # ỹ_idx(k) · u_lag(k): a fed-back output times an input
+KIND_AUX_FUNCTION = 8  # a function of aux states (code in the lag slot): the restoring terms of Fossen's g(η)
+AUX_SIN = 1
+AUX_COS = 2
+AUX_SIN_COS = 16      # + b: sin ã_idx cos ã_b
+AUX_COS_COS = 32      # + b: cos ã_idx cos ã_b
+KIN_EULER = 1         # aux_src[n_aux]: φ, θ by the Euler-angle kinematics (module docstring)
+TAN_THETA_MAX = 11.43  # |tan θ| in the kinematics held below tan 85° (a prediction near ±90° pitch stays finite)
 
 
 @njit(cache=True)
@@ -111,8 +127,16 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
             v = abs(hu[0, idx]) * hu[0, lag]
         elif kind == KIND_YU_PRODUCT:
             v = hy[0, idx] * hu[0, lag]
-        else:
+        elif kind == KIND_AUX:
             v = aux[idx]
+        elif lag == AUX_SIN:
+            v = np.sin(aux[idx])
+        elif lag == AUX_COS:
+            v = np.cos(aux[idx])
+        elif lag >= AUX_COS_COS:
+            v = np.cos(aux[idx]) * np.cos(aux[lag - AUX_COS_COS])
+        else:
+            v = np.sin(aux[idx]) * np.cos(aux[lag - AUX_SIN_COS])
         if lim > 0.0 and kind >= KIND_PRODUCT:
             # a product term enters the backbone only within its training range (clipped like
             # the HNFN's regressors): outside the data a quadratic term is not extrapolated
@@ -177,6 +201,38 @@ def clip_prediction(SI, SF, RI, RF, j, p):
                     return lo, True
                 break
     return p, False
+
+
+@njit(cache=True)
+def euler_rates(phi, theta, p, q, r):
+    """(φ̇, θ̇) of the Euler-angle kinematics (tan θ held within ±``TAN_THETA_MAX``)."""
+    t = np.tan(theta)
+    if t > TAN_THETA_MAX:
+        t = TAN_THETA_MAX
+    elif t < -TAN_THETA_MAX:
+        t = -TAN_THETA_MAX
+    sp = np.sin(phi)
+    cp = np.cos(phi)
+    return p + (q * sp + r * cp) * t, q * cp - r * sp
+
+
+@njit(cache=True)
+def propagate_euler(aux, aux_src, dt, hy):
+    """φ, θ from ã(k−1) to ã(k) by Heun's rule on the Euler kinematics with the rates ỹ(k−1)
+    (row 1 of the shifted history) and ỹ(k) (row 0); the layout of ``aux_src`` in the docstring."""
+    na = aux.shape[0]
+    ia = aux_src[na + 1]
+    it = aux_src[na + 2]
+    ip = aux_src[na + 3]
+    iq = aux_src[na + 4]
+    ir = aux_src[na + 5]
+    r1 = 1 if hy.shape[0] > 1 else 0
+    f0, g0 = euler_rates(aux[ia], aux[it], hy[r1, ip], hy[r1, iq], hy[r1, ir])
+    ph = aux[ia] + dt * f0
+    th = aux[it] + dt * g0
+    f1, g1 = euler_rates(ph, th, hy[0, ip], hy[0, iq], hy[0, ir])
+    aux[ia] = aux[ia] + 0.5 * dt * (f0 + f1)
+    aux[it] = aux[it] + 0.5 * dt * (g0 + g1)
 
 
 @njit(cache=True)
@@ -264,12 +320,15 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
                                       Fn_w[:R], yj_w[:R])
             if acted:
                 acted_count += 1
-    # auxiliary states integrate ỹ(k-1) (row 0 of hy before the shift)
-    for a in range(aux.shape[0]):
-        if np.isfinite(a_fb[a]):
-            aux[a] = a_fb[a]
-        else:
-            aux[a] = aux[a] + dt * hy[0, aux_src[a]]
+    # auxiliary states integrate ỹ(k-1) (row 0 of hy before the shift); with the Euler kinematics
+    # they are propagated after the shift, from ỹ(k−1) and ỹ(k)
+    euler = aux_src.shape[0] > aux.shape[0] and aux_src[aux.shape[0]] == KIN_EULER
+    if not euler:
+        for a in range(aux.shape[0]):
+            if np.isfinite(a_fb[a]):
+                aux[a] = a_fb[a]
+            else:
+                aux[a] = aux[a] + dt * hy[0, aux_src[a]]
     for l in range(L - 1, 0, -1):
         for i in range(ny):
             hy[l, i] = hy[l - 1, i]
@@ -290,6 +349,16 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
             hm[0, i] = 0.0
     for i in range(nu):
         hu[0, i] = u_k[i]
+    if euler:  # from ã(k−1) and the rates at k−1 and k; a measured ã(k) replaces its propagation
+        measured = True
+        for a in range(aux.shape[0]):
+            if not np.isfinite(a_fb[a]):
+                measured = False
+        if not measured:
+            propagate_euler(aux, aux_src, dt, hy)
+        for a in range(aux.shape[0]):
+            if np.isfinite(a_fb[a]):
+                aux[a] = a_fb[a]
     for i in range(ny):
         for q in range(nu):
             sens[i, q] = 0.0
@@ -313,7 +382,7 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
                     sens[o, RI[ro + q, 1]] += RF[ro + q, 2]
                     if q < N:
                         direct = True
-                elif RI[ro + q, 0] >= KIND_UU_PRODUCT and RF[ro + q, 2] != 0.0:
+                elif KIND_UU_PRODUCT <= RI[ro + q, 0] <= KIND_YU_PRODUCT and RF[ro + q, 2] != 0.0:
                     _product_sensitivity(RI[ro + q, 0], RI[ro + q, 1], RI[ro + q, 2], RF[ro + q, 2], raw_w[q], hy, hu, sens[o])
         nonzero = False  # a residual HNFN with all-zero consequents outputs exactly 0 (gradient 0): skip it
         for m in range(wo, wo + M * R):
@@ -377,7 +446,8 @@ def coupled_run(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev,
 # with a handful of arguments. The buffers' layout is written by
 # :meth:`hnfn_auv.ident.identifier.OnlineIdentifier._pack` into the header of ``IB``:
 # IB[0:16] = [n_sub, n_reg, n_aux, L, ny, nu, Nmax, off_SI, off_RI, off_aux_src,
-#             off_SF, off_RF, off_cf, off_sf, off_wf, len_cf] (offsets into IB / PB),
+#             off_SF, off_RF, off_cf, off_sf, off_wf, len_cf] (offsets into IB / PB; aux_src is
+#             the rest of IB, its kinematics part included),
 # len_wf = len(PB) - off_wf; the state buffer SB holds hy, hm, hu, aux, xprev, base, bmeas,
 # pred, sens in that order.
 
@@ -395,7 +465,7 @@ def packed_step(IB, PB, SB, u_k, y_meas, a_meas, flags, margin, dt):
     Nmax = IB[6]
     SI = IB[IB[7]:IB[7] + 8 * n_sub].reshape((n_sub, 8))
     RI = IB[IB[8]:IB[8] + 3 * n_reg].reshape((n_reg, 3))
-    aux_src = IB[IB[9]:IB[9] + n_aux]
+    aux_src = IB[IB[9]:]
     SF = PB[IB[10]:IB[10] + 10 * n_sub].reshape((n_sub, 10))
     RF = PB[IB[11]:IB[11] + 3 * n_reg].reshape((n_reg, 3))
     cf = PB[IB[12]:IB[12] + IB[15]]
