@@ -101,8 +101,11 @@ def _records(vehicle, spec: ExcitationSpec, seed: int, noise_pct: float = 0.0, h
 
 def _fit(iset: str, recs: Mapping[str, AUVRecord], dt: float, hnfn: Mapping, candidates: bool) -> CoupledIdentifier:
     """The six-sub-model identifier of input set ``iset``: backbone family, lags and residuals chosen by
-    blocked cross-validation over data sets 1 and 2 (``auv.fit_auv_identifier``); never the validation record."""
-    return fit_auv_identifier(iset, recs["set1"], recs["set2"], dt, hnfn=hnfn, candidates=candidates)
+    blocked cross-validation over data sets 1 and 2 (``auv.fit_auv_identifier``); never the validation record.
+    Without ``candidates`` (``quick``) also without the product family [choice: the quick mode's
+    speed; its search costs 10–15 s CPU per fit on our plant]."""
+    return fit_auv_identifier(iset, recs["set1"], recs["set2"], dt, hnfn=hnfn, candidates=candidates,
+                              products=None if candidates else False)
 
 
 def _score(rec: AUVRecord, pred: np.ndarray) -> dict[str, float]:
