@@ -160,8 +160,16 @@ def test_autopilot_with_a_fitted_extended_identifier_uses_the_measured_pitch():
     veh = load_vehicle("unsw-canberra")
     ex = paper_excitation(0)
     r1, r2 = (simulate_auv_record(veh, ex[k][1][:300], 0.1, seed=i) for i, k in enumerate(list(ex)[:2]))
-    m = auv_identifier("extended", 0.1, hnfn={"epochs": 3, "de": {"pop_size": 4, "generations": 1}}, candidates=False)
+    m = auv_identifier("extended", 0.1, hnfn={"epochs": 3, "de": {"pop_size": 4, "generations": 1}}, candidates=False,
+                       attitude=True)
     m.fit(r1.tau, r1.nu_meas, aux_of(m, r1), r2.tau, r2.nu_meas, aux_of(m, r2))
+    # the restoring terms get their least-squares coefficients (fit_auv_identifier's product family
+    # chooses them per sub-model; here by hand, the test is about the autopilot feeding the pitch)
+    for j in range(len(m.submodels)):
+        X, y = m.regression_data(j, r1.tau, r1.nu_meas, aux_of(m, r1))
+        th = np.linalg.lstsq(np.column_stack([X, np.ones(len(y))]), y, rcond=None)[0]
+        m.lin_[j] = np.concatenate([[th[-1]], th[:-1]])
+    m._pack()
     preds = {}
     for theta in (0.0, 0.3):
         ap = HNFNAutopilot(loops(), AdaptationConfig(enabled=True), m.online())
@@ -173,5 +181,5 @@ def test_autopilot_with_a_fitted_extended_identifier_uses_the_measured_pitch():
             if k == 0:  # first sample: nothing learnt yet (later the constant fake measurements are learnt)
                 preds[theta] = ap.identifier.prediction
         assert ap.identifier.steps == 10 and np.all(np.isfinite(ap.last_jp)) and ap.ident_failures == 0
-    # the pitch sub-model has theta as a regressor (restoring moment): the measured pitch lowers its q prediction
+    # the pitch sub-model has sin(theta) as a regressor (restoring moment): the measured pitch lowers its q prediction
     assert preds[0.3][4] < preds[0.0][4] - 1e-4

@@ -16,7 +16,7 @@ from hnfn_auv.vehicle import load_vehicle
 
 @pytest.fixture(scope="module")
 def fitted():
-    """The extended set's backbone family at lag 2 (every velocity and input at k and k−1, plus φ, θ),
+    """The extended set's backbone family at lag 2 (every velocity and input at k and k−1),
     with a non-zero residual HNFN in every sub-model (random consequents added), so that both
     parts of the model and the lag ordering are exercised."""
     veh = load_vehicle("unsw-canberra")
@@ -124,7 +124,13 @@ def test_rollout_responses_and_a_clipped_input(fitted):
         tp[0, i] += h[i]
         tm[0, i] -= h[i]
         F = (oid.rollout(tp, y, a)[0] - oid.rollout(tm, y, a)[0]) / (2 * h[i])
-        np.testing.assert_allclose(G[:, :, i], F, rtol=2e-3, atol=1e-9)
+        # row 0 is the analytic sensitivity (central differences); the later rows are, as documented,
+        # one-sided directional derivatives with step h (rtol 2e-3 against central differences held
+        # only by chance: 1 % off on this model since 2026-12-16)
+        np.testing.assert_allclose(G[0, :, i], F[0], rtol=2e-3, atol=1e-9)
+        F1 = (oid.rollout(tp, y, a)[0] - oid.rollout(tau, y, a)[0]) / h[i]
+        np.testing.assert_allclose(G[1:, :, i], F1[1:], rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(G[1:, :, i], F[1:], rtol=2e-2, atol=1e-6)
     # an input outside the training range: the residual HNFN is held at its clip, the Jacobian is
     # the backbone's coefficient alone; far outside, the prediction guard holds q̂ and dq̂/du = 0;
     # finite differences of the prediction agree in both cases

@@ -156,8 +156,10 @@ def auv_identifier(input_set: str | Mapping[str, Sequence[str]] = "paper", dt: f
     damping terms), in the backbone and in the residual HNFN.
     ``attitude`` (backbone family, ``"paper"`` and ``"extended"``): the restoring terms
     ``RESTORING`` of φ̃, θ̃ (propagated by the Euler kinematics, ``kinematics="euler"``) in every
-    sub-model's backbone (for ``"paper"`` outside the HNFN's premises); default: on for
-    ``"extended"``, off for ``"paper"``; ``"extended-noaux"`` is ``"extended"`` without them.
+    sub-model's backbone (for ``"paper"`` outside the HNFN's premises), default off: like product
+    terms they enter a fit only where a selection gives them a coefficient, which
+    :func:`fit_auv_identifier`'s product family does per sub-model (a plain ``fit`` keeps them at 0
+    unless its set-2 product ridge step takes them); ``"extended-noaux"`` is ``"extended"``.
     ``products`` (backbone family): further product regressors of every sub-model's backbone
     (``frols.product_pool`` names, at lag 0; coefficients 0 until the selection gives them one).
     Use :func:`fit_auv_identifier` to choose the lags (blocked cross-validation over the estimation records).
@@ -173,7 +175,7 @@ def auv_identifier(input_set: str | Mapping[str, Sequence[str]] = "paper", dt: f
         if attitude and not (backbone and input_set in ("paper", "extended")):
             raise ValueError("attitude: the restoring terms are part of the backbone family's 'paper' and 'extended' sets only")
         if backbone and input_set in ("paper", "extended"):
-            attitude = (input_set == "extended") if attitude is None else bool(attitude)
+            attitude = bool(attitude)
             regs = {o: AUV_INPUTS + NU_NAMES for o in NU_NAMES}
         if backbone and input_set == "paper":
             # the paper's regressors are the HNFN's premises; the backbone reads every measured signal
