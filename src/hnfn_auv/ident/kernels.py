@@ -19,13 +19,14 @@ Flat layout (all C-contiguous)
                           the domain it was trained on [choice]; y_clip > 0 keeps every prediction
                           inside ±y_clip (normalised) of its own fed-back regressor's training range
                           (if it has one), a divergence guard; 0 disables each.
-``RI (n_reg, 3) int64``   [kind (0 input, 1 output, 2 auxiliary, 3 product ỹ_a ỹ_b, 4 |ỹ_a| ỹ_b), index, lag
-                          (for 3 and 4: index a, and b in the lag slot; both outputs at lag 0; 5–7 the
-                          same of inputs / output × input; 8 a function of aux state a, its code in
-                          the lag slot: ``AUX_SIN`` sin ã_a, ``AUX_COS`` cos ã_a, ``AUX_SIN_COS`` + b
+``RI (n_reg, 3) int64``   [kind (0 input, 1 output, 2 auxiliary, 3 product ỹ_a ỹ_b, 4 |ỹ_a| ỹ_b, 5-7 the
+                          products with inputs, 8 degree 3 ỹ_a ỹ_b ỹ_c, 9 a function of aux states), index, lag
+                          (for 3-7: index a, and b in the lag slot; for 8: a, and b·ny + c in the lag
+                          slot; every factor at lag 0; for 9 aux state a, the function's code in the
+                          lag slot: ``AUX_SIN`` sin ã_a, ``AUX_COS`` cos ã_a, ``AUX_SIN_COS`` + b
                           sin ã_a cos ã_b, ``AUX_COS_COS`` + b cos ã_a cos ã_b: the restoring terms of
-                          Fossen's g(η); like the products (kinds ≥ 3) it enters the backbone only,
-                          within its training range)]
+                          Fossen's g(η); like the products 3-7 it enters the backbone only, within
+                          its training range)]
 ``RF (n_reg, 3) float64`` [x_offset, x_scale, lin] (normalised x = (raw − offset) / scale; lin = the
                           coefficient of the raw, unclipped regressor in the linear backbone)
 
@@ -60,7 +61,7 @@ from hnfn_auv.hnfn.kernels import _bp_update_ws, _input_gradient_ws, forward_cor
 # composition by other kernels but are not public API: :class:`hnfn_auv.ident.identifier.CoupledIdentifier`
 # is the named structure around them.
 __all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "KIND_UU_PRODUCT", "KIND_ABS_UU_PRODUCT",
-           "KIND_YU_PRODUCT", "KIND_AUX_FUNCTION", "SI_COLUMNS"]
+           "KIND_YU_PRODUCT", "KIND_TRIPLE", "KIND_AUX_FUNCTION", "SI_COLUMNS"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
 
@@ -72,7 +73,12 @@ KIND_ABS_PRODUCT = 4  # |ỹ_idx(k)| · ỹ_lag(k)
 KIND_UU_PRODUCT = 5   # u_idx(k) · u_lag(k): a product of two inputs at lag 0
 KIND_ABS_UU_PRODUCT = 6  # |u_idx(k)| · u_lag(k)
 KIND_YU_PRODUCT = 7   # ỹ_idx(k) · u_lag(k): a fed-back output times an input
-KIND_AUX_FUNCTION = 8  # a function of aux states (code in the lag slot): the restoring terms of Fossen's g(η)
+# ỹ_a(k) ỹ_b(k) ỹ_c(k), a = idx, b = lag // ny, c = lag % ny: a degree-3 product of fed-back outputs
+# (the cube ỹ_a³ when a = b = c). Not clipped to its training range, unlike the kinds 3-7 [choice: a
+# cubic restoring force is the term that must extrapolate (a hardening spring beyond the estimation
+# amplitude); its factors are fed-back outputs, which the prediction guard y_clip bounds]
+KIND_TRIPLE = 8
+KIND_AUX_FUNCTION = 9  # a function of aux states (code in the lag slot): the restoring terms of Fossen's g(η)
 AUX_SIN = 1
 AUX_COS = 2
 AUX_SIN_COS = 16      # + b: sin ã_idx cos ã_b
@@ -127,6 +133,9 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
             v = abs(hu[0, idx]) * hu[0, lag]
         elif kind == KIND_YU_PRODUCT:
             v = hy[0, idx] * hu[0, lag]
+        elif kind == KIND_TRIPLE:
+            ny = hy.shape[1]
+            v = hy[0, idx] * hy[0, lag // ny] * hy[0, lag % ny]
         elif kind == KIND_AUX:
             v = aux[idx]
         elif lag == AUX_SIN:
@@ -137,7 +146,7 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
             v = np.cos(aux[idx]) * np.cos(aux[lag - AUX_COS_COS])
         else:
             v = np.sin(aux[idx]) * np.cos(aux[lag - AUX_SIN_COS])
-        if lim > 0.0 and kind >= KIND_PRODUCT:
+        if lim > 0.0 and kind >= KIND_PRODUCT and kind != KIND_TRIPLE:
             # a product term enters the backbone only within its training range (clipped like
             # the HNFN's regressors): outside the data a quadratic term is not extrapolated
             vhi = RF[ro + q, 0] + lim * RF[ro + q, 1]
@@ -181,6 +190,31 @@ def _product_sensitivity(kind, a, b, coef, used, hy, hu, out):
         if used != hy[0, a] * hu[0, b]:
             return
         out[b] += coef * hy[0, a]
+
+
+@njit(cache=True)
+def product_output_derivative(kind, a, b, o, used, hy, hu):
+    """d(term)/dỹ_o(k) of a product term (kinds 3-8): the derivative of the value the backbone
+    reads, ``used``, with respect to the fed-back output o at lag 0; 0.0 where the term was
+    clipped to its training range (``used`` differs from the unclipped value) or does not
+    contain ỹ_o (a product of inputs)."""
+    if kind == KIND_PRODUCT:
+        if used != hy[0, a] * hy[0, b]:
+            return 0.0
+        return (hy[0, b] if a == o else 0.0) + (hy[0, a] if b == o else 0.0)
+    if kind == KIND_ABS_PRODUCT:
+        if used != abs(hy[0, a]) * hy[0, b]:
+            return 0.0
+        return (np.sign(hy[0, a]) * hy[0, b] if a == o else 0.0) + (abs(hy[0, a]) if b == o else 0.0)
+    if kind == KIND_YU_PRODUCT:
+        if a != o or used != hy[0, a] * hu[0, b]:
+            return 0.0
+        return hu[0, b]
+    if kind == KIND_TRIPLE:
+        ny = hy.shape[1]
+        f0, f1, f2 = hy[0, a], hy[0, b // ny], hy[0, b % ny]
+        return (f1 * f2 if a == o else 0.0) + (f0 * f2 if b // ny == o else 0.0) + (f0 * f1 if b % ny == o else 0.0)
+    return 0.0
 
 
 @njit(cache=True)
