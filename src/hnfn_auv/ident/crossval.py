@@ -209,7 +209,7 @@ class _Lag:
 
 def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, progress=None, folds: int = CV_FOLDS,
               refit: bool | None = None, products: Callable | None = None, *, aux: Callable | None = None,
-              lag_of: Callable | None = None, arx_keys: Sequence | None = None, train: bool = True):
+              lag_of: Callable | None = None, arx_keys: Sequence | None = None, train: bool = True, explore: bool = False):
     """Choose the structure of the backbone family by blocked cross-validation (module docstring).
 
     ``factory(n)`` makes an unfitted backbone-family identifier of lag n; ``U1, Y1, U2, Y2`` are
@@ -225,12 +225,19 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     ``lags`` may be structure keys other than the lag (``lag_of(key)`` is the lag, default
     ``int``); ``arx_keys``: the keys whose pure backbone is ARX(n, n), among which the reference
     is chosen (default: every key). ``train=False``: no simulation-error training in the
-    selection (the candidates as fitted; a caller whose time budget does not allow it)."""
+    selection (the candidates as fitted; a caller whose time budget does not allow it).
+    ``explore`` (the six-sub-model identifier, ``auv.fit_auv_identifier``): in the product
+    families the greedy search also follows a path whose steps need not be admissible, sweeping
+    the outputs twice (a step in one sub-model changes what the others see in free run, so a
+    coupled model can need two steps together); the choice is the best admissible candidate
+    visited if its per-fold scores beat the ARX reference's by more than one standard error of the
+    paired difference (the 1-SE rule of the orders, toward the simpler model), else ARX (more
+    candidates are searched, so a gain within the folds' scatter is not taken)."""
     from hnfn_auv.hnfn.model import _one_blas_thread
 
     with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
         return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products, aux, lag_of or int, arx_keys,
-                          train)
+                          train, explore)
 
 
 PRODUCT_KEY = "products"  # the key (n, PRODUCT_KEY) of the product-backbone family of lag n
@@ -265,14 +272,17 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
 
     options, terms = [], []
     nr = len(FROLS_RIDGES)
-    for j, sm in enumerate(m.submodels):
-        X, y = m._pairs(j, recs)
-        prod = m._product_mask(j)
-        lin = np.flatnonzero(~prod)
-        pidx = np.flatnonzero(prod)
-        one = np.ones((X.shape[0], 1))
-        order, _ = forward_select(np.column_stack([X[:, lin], one]), X[:, pidx], y, FROLS_MAX_TERMS)
-        opts = [(m.models_[j], m.lin_[j].copy())]
+    # ``m.option_lags`` (the six-sub-model identifier's product family, ``auv.fit_auv_identifier``):
+    # after the options above, every sub-model also gets the backbone options (ARX part + the first
+    # t terms, padded the same way) with its linear part at each lower lag L (its columns of lag
+    # >= L dropped), so one sub-model may keep few lags while another keeps many [choice]
+    lag_variants = bool(getattr(m, "option_lags", False))
+    n_lag = m.max_lag + 1
+    opt_terms = []
+
+    def backbone_options(lin, order, first):
+        """[first] + the first t terms' options for t = 1..len(order), padded to FROLS_MAX_TERMS."""
+        opts, o_terms = [first], [[]]
         for t in range(1, len(order) + 1):
             cols = np.concatenate([lin, pidx[order[:t]]])
             A = np.column_stack([X[:, cols], one])
@@ -287,8 +297,20 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
                 v[0] = th[-1]
                 v[1:][cols] = th[:-1]
                 opts.append((m.models_[j], v))
+                o_terms.append([sm.regressors[i] for i in pidx[order[:t]]])
         last = opts[-nr:] if order else opts[:1] * nr
         opts += last * (FROLS_MAX_TERMS - len(order))
+        o_terms += (o_terms[-nr:] if order else o_terms[:1] * nr) * (FROLS_MAX_TERMS - len(order))
+        return opts, o_terms
+
+    for j, sm in enumerate(m.submodels):
+        X, y = m._pairs(j, recs)
+        prod = m._product_mask(j)
+        lin = np.flatnonzero(~prod)
+        pidx = np.flatnonzero(prod)
+        one = np.ones((X.shape[0], 1))
+        order, _ = forward_select(np.column_stack([X[:, lin], one]), X[:, pidx], y, FROLS_MAX_TERMS)
+        opts, o_terms = backbone_options(lin, order, (m.models_[j], m.lin_[j].copy()))
         # the residual HNFN on the richest polynomial backbone (every term taken, least squares)
         # [choice: one backbone and the one-step feed only — the plain family's candidates × its
         # three feeds on every backbone option would multiply the fitting cost by 30; the
@@ -300,23 +322,42 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
         for cand in m.hnfn_candidates:
             opts.append((HNFNRegressor(**{**kw, **cand, "de": None}).fit(X[:, :nh], r) if X.shape[0] >= nh + 10 else m.models_[j],
                          base.copy()))
+            o_terms.append([sm.regressors[i] for i in pidx[order]])  # (on the richest backbone)
+        if lag_variants:
+            col_lag = np.array([lag if kind <= 1 else 0 for kind, _, lag in m._regs[j]])
+            for L in range(n_lag - 1, 0, -1):
+                lin_L = np.flatnonzero(~prod & (col_lag < L))
+                order_L, _ = forward_select(np.column_stack([X[:, lin_L], one]), X[:, pidx], y, FROLS_MAX_TERMS)
+                v = np.zeros(X.shape[1] + 1)  # the linear backbone of lag L (least squares on its columns)
+                th = lstsq_scaled(np.column_stack([X[:, lin_L], one]), y[:, None])[:, 0]
+                v[0], v[1:][lin_L] = th[-1], th[:-1]
+                o, t_ = backbone_options(lin_L, order_L, (m.models_[j], v))
+                opts += o
+                o_terms += t_
         options.append(opts)
+        opt_terms.append(o_terms)
         terms.append([sm.regressors[i] for i in pidx[order]])
-    m.candidate_labels_ = (["none"] + [f"products:{t}" + ("" if r is None else f" ridge {r:g}")
-                                       for t in range(1, FROLS_MAX_TERMS + 1) for r in FROLS_RIDGES]
-                           + [f"products:{FROLS_MAX_TERMS}+{i}:one-step" for i in range(len(m.hnfn_candidates))])
+    labels = ["none"] + [f"products:{t}" + ("" if r is None else f" ridge {r:g}")
+                         for t in range(1, FROLS_MAX_TERMS + 1) for r in FROLS_RIDGES]
+    block = list(labels)
+    labels += [f"products:{FROLS_MAX_TERMS}+{i}:one-step" for i in range(len(m.hnfn_candidates))]
+    if lag_variants:
+        labels += [f"lag {L}" + ("" if lab == "none" else " " + lab) for L in range(n_lag - 1, 0, -1) for lab in block]
+        m.option_terms_ = opt_terms
+    m.candidate_labels_ = labels
     m.product_terms_ = terms
     return options, terms
 
 
-def _product_residual(i: int) -> int:
-    """The residual HNFN candidate of option ``i`` of a product family (``product_options``), or -1."""
+def _product_residual(i: int, n_res: int | None = None) -> int:
+    """The residual HNFN candidate of option ``i`` of a product family (``product_options``), or -1
+    (``n_res``: the model's number of residual candidates; the options after them are lag variants)."""
     base = 1 + FROLS_MAX_TERMS * len(FROLS_RIDGES)
-    return i - base if i >= base else -1
+    return i - base if i >= base and (n_res is None or i < base + n_res) else -1
 
 
 def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=None, aux=None, lag_of=int, arx_keys=None,
-               train=True):
+               train=True, explore=False):
     from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
@@ -449,20 +490,26 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         return admissible_errors(E, ref_E)
 
     # 3. greedy per output from the pure backbone, at every lag (and in every product family)
+    #    (``explore``, product families: also a path whose steps need not be admissible, with two
+    #    passes over the outputs; the choice below is still the best admissible candidate visited)
     for key, lg in fitted.items():
         say(f"lag {key}: residual options scored on the held blocks")
-        cur = zero
-        cur_sc = summary(add(key, cur))[0]
-        for j in range(n_sub):
-            best = None
-            for i in range(1, lg.n_opt[j]):
-                c = cur[:j] + (i,) + cur[j + 1:]
-                E = add(key, c)
-                sc = summary(E)[0]
-                if admissible(E) and sc < cur_sc:
-                    best, cur_sc = c, sc
-            if best is not None:
-                cur = best
+        for need_admissible in ((True, False) if explore and _is_product(key) else (True,)):
+            cur = zero
+            cur_sc = summary(add(key, cur))[0]
+            for sweep in range(1 if need_admissible else 2):
+                for j in range(n_sub):
+                    best = None
+                    for i in range(0 if sweep else 1, lg.n_opt[j]):
+                        c = cur[:j] + (i,) + cur[j + 1:]
+                        if c == cur:
+                            continue
+                        E = add(key, c)
+                        sc = summary(E)[0]
+                        if (admissible(E) or not need_admissible) and sc < cur_sc:
+                            best, cur_sc = c, sc
+                    if best is not None:
+                        cur = best
     # 4. simulation-error training: (a) the best candidates as fitted and the best pure backbone
     #    after the short training; (b) every candidate of the search after the whole schedule,
     #    the best pure backbone first, then feed by feed, within the compute budget
@@ -528,7 +575,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             o = opts[j][i]
             h, lin = o if isinstance(o, tuple) else (o, m.lin_[j])
             n += int(np.count_nonzero(lin)) if _is_product(key) else len(lin)
-            if i and (not isinstance(o, tuple) or _product_residual(i) >= 0):
+            if i and (not isinstance(o, tuple) or _product_residual(i, len(m.hnfn_candidates)) >= 0):
                 n += h.weights_.size + h.centers_.size + h.sigmas_.size
         return int(n)
 
@@ -556,6 +603,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], bool(k[2]) and k[2] >= CONTINUED)) if stable(k))
     ok = [k for k in ok if k not in unstable]
     chosen = b
+    ref_k = (ref_key, zero, False)
+    if explore and b != ref_k:  # (explore) a candidate other than ARX must beat it by more than one standard error
+        d = rows[b][1] - rows[ref_k][1]
+        se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
+        if not float(np.mean(d)) < -se:
+            chosen = ref_k
 
     def label(k):
         key, combo, trained = k
@@ -598,7 +651,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)
     prod_fam = _is_product(key)
-    model.selected_ = {sm.output: (_product_residual(i) if prod_fam else (i - 1) // nf if i else -1)
+    model.selected_ = {sm.output: (_product_residual(i, len(model.hnfn_candidates)) if prod_fam else (i - 1) // nf if i else -1)
                        for sm, i in zip(model.submodels, combo)}
     lab = model.candidate_labels_
     model.selection_ = {
@@ -611,7 +664,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
         **({"continuation": "rejected by the stability guard at the final refit: the residual is clipped"} if refit_flat else {}),
     }
-    if prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
+    if prod_fam and hasattr(model, "option_terms_"):  # (options with lag variants: the terms of each option)
+        model.selection_["products"] = {sm.output: list(t[i]) for sm, t, i in zip(model.submodels, model.option_terms_, combo)}
+    elif prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
         nr = len(FROLS_RIDGES)
         model.selection_["products"] = {sm.output: list(t[:(i - 1) // nr + 1 if i else 0])
                                         for sm, t, i in zip(model.submodels, model.product_terms_, combo)}

@@ -24,9 +24,13 @@ Flat layout (all C-contiguous)
                           inside ±y_clip (normalised) of its own fed-back regressor's training range
                           (if it has one), a divergence guard; 0 disables each.
 ``RI (n_reg, 3) int64``   [kind (0 input, 1 output, 2 auxiliary, 3 product ỹ_a ỹ_b, 4 |ỹ_a| ỹ_b, 5-7 the
-                          products with inputs, 8 degree 3 ỹ_a ỹ_b ỹ_c), index, lag
+                          products with inputs, 8 degree 3 ỹ_a ỹ_b ỹ_c, 9 a function of aux states), index, lag
                           (for 3-7: index a, and b in the lag slot; for 8: a, and b·ny + c in the lag
-                          slot; every factor at lag 0)]
+                          slot; every factor at lag 0; for 9 aux state a, the function's code in the
+                          lag slot: ``AUX_SIN`` sin ã_a, ``AUX_COS`` cos ã_a, ``AUX_SIN_COS`` + b
+                          sin ã_a cos ã_b, ``AUX_COS_COS`` + b cos ã_a cos ã_b: the restoring terms of
+                          Fossen's g(η); like the products 3-7 it enters the backbone only, within
+                          its training range)]
 ``RF (n_reg, 3) float64`` [x_offset, x_scale, lin] (normalised x = (raw − offset) / scale; lin = the
                           coefficient of the raw, unclipped regressor in the linear backbone)
 
@@ -40,6 +44,10 @@ With increment = 1 the sub-model predicts y(k+1) − ỹ(k) instead of y(k+1) [c
 
 State (``ST``) arrays, owned by the caller and updated in place:
 ``hy (L, ny)`` ỹ history (row 0 = ỹ(k)), ``hm (L, ny)`` 1.0 where that entry was measured, ``hu (L, nu)`` input history, ``aux (na,)`` ã(k),
+``aux_src``: per aux state the output it integrates (ã(k) = ã(k−1) + dt ỹ_src(k−1)); with
+``KIN_EULER`` appended, followed by [aux index of φ, of θ, output index of p, q, r], φ and θ are
+propagated instead by the Euler-angle kinematics φ̇ = p + (q sin φ + r cos φ) tan θ,
+θ̇ = q cos φ − r sin φ (Fossen 2021, eq. 2.29), Heun's rule over [k−1, k] from ỹ(k−1) and ỹ(k),
 ``xprev (n_sub, Nmax)`` the normalised regressors of the last prediction, ``base (n_sub,)`` the
 ỹ(k) the increments were added to, ``bmeas (n_sub,)`` 1.0 if that ỹ(k) was measured, ``pred (ny,)`` ŷ(k+1), ``sens (ny, nu)`` dŷ(k+1)/du(k):
 the derivative of exactly what ``pred`` computes (backbone coefficient plus the HNFN's gradient,
@@ -57,7 +65,7 @@ from hnfn_auv.hnfn.kernels import _bp_update_ws, _input_gradient_ws, forward_cor
 # composition by other kernels but are not public API: :class:`hnfn_auv.ident.identifier.CoupledIdentifier`
 # is the named structure around them.
 __all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "KIND_UU_PRODUCT", "KIND_ABS_UU_PRODUCT",
-           "KIND_YU_PRODUCT", "KIND_TRIPLE", "SI_COLUMNS", "SF_COLUMNS"]
+           "KIND_YU_PRODUCT", "KIND_TRIPLE", "KIND_AUX_FUNCTION", "SI_COLUMNS", "SF_COLUMNS"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
 SF_COLUMNS = 11  # columns of SF (layout above)
@@ -75,6 +83,13 @@ KIND_YU_PRODUCT = 7   # ỹ_idx(k) · u_lag(k): a fed-back output times an input
 # cubic restoring force is the term that must extrapolate (a hardening spring beyond the estimation
 # amplitude); its factors are fed-back outputs, which the prediction guard y_clip bounds]
 KIND_TRIPLE = 8
+KIND_AUX_FUNCTION = 9  # a function of aux states (code in the lag slot): the restoring terms of Fossen's g(η)
+AUX_SIN = 1
+AUX_COS = 2
+AUX_SIN_COS = 16      # + b: sin ã_idx cos ã_b
+AUX_COS_COS = 32      # + b: cos ã_idx cos ã_b
+KIN_EULER = 1         # aux_src[n_aux]: φ, θ by the Euler-angle kinematics (module docstring)
+TAN_THETA_MAX = 11.43  # |tan θ| in the kinematics held below tan 85° (a prediction near ±90° pitch stays finite)
 
 
 @njit(cache=True)
@@ -126,8 +141,16 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
         elif kind == KIND_TRIPLE:
             ny = hy.shape[1]
             v = hy[0, idx] * hy[0, lag // ny] * hy[0, lag % ny]
-        else:
+        elif kind == KIND_AUX:
             v = aux[idx]
+        elif lag == AUX_SIN:
+            v = np.sin(aux[idx])
+        elif lag == AUX_COS:
+            v = np.cos(aux[idx])
+        elif lag >= AUX_COS_COS:
+            v = np.cos(aux[idx]) * np.cos(aux[lag - AUX_COS_COS])
+        else:
+            v = np.sin(aux[idx]) * np.cos(aux[lag - AUX_SIN_COS])
         if lim > 0.0 and kind >= KIND_PRODUCT and kind != KIND_TRIPLE:
             # a product term enters the backbone only within its training range (clipped like
             # the HNFN's regressors): outside the data a quadratic term is not extrapolated
@@ -259,6 +282,38 @@ def edge_curvature(x, c, s, W, R, eps, freq, d, N, xs, gp, gm, phi, dphi, L, F, 
 
 
 @njit(cache=True)
+def euler_rates(phi, theta, p, q, r):
+    """(φ̇, θ̇) of the Euler-angle kinematics (tan θ held within ±``TAN_THETA_MAX``)."""
+    t = np.tan(theta)
+    if t > TAN_THETA_MAX:
+        t = TAN_THETA_MAX
+    elif t < -TAN_THETA_MAX:
+        t = -TAN_THETA_MAX
+    sp = np.sin(phi)
+    cp = np.cos(phi)
+    return p + (q * sp + r * cp) * t, q * cp - r * sp
+
+
+@njit(cache=True)
+def propagate_euler(aux, aux_src, dt, hy):
+    """φ, θ from ã(k−1) to ã(k) by Heun's rule on the Euler kinematics with the rates ỹ(k−1)
+    (row 1 of the shifted history) and ỹ(k) (row 0); the layout of ``aux_src`` in the docstring."""
+    na = aux.shape[0]
+    ia = aux_src[na + 1]
+    it = aux_src[na + 2]
+    ip = aux_src[na + 3]
+    iq = aux_src[na + 4]
+    ir = aux_src[na + 5]
+    r1 = 1 if hy.shape[0] > 1 else 0
+    f0, g0 = euler_rates(aux[ia], aux[it], hy[r1, ip], hy[r1, iq], hy[r1, ir])
+    ph = aux[ia] + dt * f0
+    th = aux[it] + dt * g0
+    f1, g1 = euler_rates(ph, th, hy[0, ip], hy[0, iq], hy[0, ir])
+    aux[ia] = aux[ia] + 0.5 * dt * (f0 + f1)
+    aux[it] = aux[it] + 0.5 * dt * (g0 + g1)
+
+
+@njit(cache=True)
 def workspace_size(SI, Nmax):
     """Length of the flat workspace :func:`coupled_step` needs (``Nmax`` = the widest sub-model)."""
     Rmax = 1
@@ -347,12 +402,15 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
                                       Fn_w[:R], yj_w[:R])
             if acted:
                 acted_count += 1
-    # auxiliary states integrate ỹ(k-1) (row 0 of hy before the shift)
-    for a in range(aux.shape[0]):
-        if np.isfinite(a_fb[a]):
-            aux[a] = a_fb[a]
-        else:
-            aux[a] = aux[a] + dt * hy[0, aux_src[a]]
+    # auxiliary states integrate ỹ(k-1) (row 0 of hy before the shift); with the Euler kinematics
+    # they are propagated after the shift, from ỹ(k−1) and ỹ(k)
+    euler = aux_src.shape[0] > aux.shape[0] and aux_src[aux.shape[0]] == KIN_EULER
+    if not euler:
+        for a in range(aux.shape[0]):
+            if np.isfinite(a_fb[a]):
+                aux[a] = a_fb[a]
+            else:
+                aux[a] = aux[a] + dt * hy[0, aux_src[a]]
     for l in range(L - 1, 0, -1):
         for i in range(ny):
             hy[l, i] = hy[l - 1, i]
@@ -373,6 +431,16 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
             hm[0, i] = 0.0
     for i in range(nu):
         hu[0, i] = u_k[i]
+    if euler:  # from ã(k−1) and the rates at k−1 and k; a measured ã(k) replaces its propagation
+        measured = True
+        for a in range(aux.shape[0]):
+            if not np.isfinite(a_fb[a]):
+                measured = False
+        if not measured:
+            propagate_euler(aux, aux_src, dt, hy)
+        for a in range(aux.shape[0]):
+            if np.isfinite(a_fb[a]):
+                aux[a] = a_fb[a]
     for i in range(ny):
         for q in range(nu):
             sens[i, q] = 0.0
@@ -469,7 +537,8 @@ def coupled_run(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev,
 # with a handful of arguments. The buffers' layout is written by
 # :meth:`hnfn_auv.ident.identifier.OnlineIdentifier._pack` into the header of ``IB``:
 # IB[0:16] = [n_sub, n_reg, n_aux, L, ny, nu, Nmax, off_SI, off_RI, off_aux_src,
-#             off_SF, off_RF, off_cf, off_sf, off_wf, len_cf] (offsets into IB / PB),
+#             off_SF, off_RF, off_cf, off_sf, off_wf, len_cf] (offsets into IB / PB; aux_src is
+#             the rest of IB, its kinematics part included),
 # len_wf = len(PB) - off_wf; the state buffer SB holds hy, hm, hu, aux, xprev, base, bmeas,
 # pred, sens in that order.
 
@@ -487,7 +556,7 @@ def packed_step(IB, PB, SB, u_k, y_meas, a_meas, flags, margin, dt):
     Nmax = IB[6]
     SI = IB[IB[7]:IB[7] + 8 * n_sub].reshape((n_sub, 8))
     RI = IB[IB[8]:IB[8] + 3 * n_reg].reshape((n_reg, 3))
-    aux_src = IB[IB[9]:IB[9] + n_aux]
+    aux_src = IB[IB[9]:]
     SF = PB[IB[10]:IB[10] + SF_COLUMNS * n_sub].reshape((n_sub, SF_COLUMNS))
     RF = PB[IB[11]:IB[11] + 3 * n_reg].reshape((n_reg, 3))
     cf = PB[IB[12]:IB[12] + IB[15]]
