@@ -98,6 +98,19 @@ _TRAINED_LABEL = {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulat
 CONTINUED = 10
 CV_CONTINUED = True      # offer the continued forms (False: every residual flat beyond its range, as before 2026-12-16, 16 UTC)
 _TRAINED_LABEL.update({CONTINUED + t: lab + " +continued" for t, lab in list(_TRAINED_LABEL.items())})
+
+
+def _is_continued(trained) -> bool:
+    """Whether a candidate's training kind is a continued form (kind ``CONTINUED`` + t)."""
+    return bool(trained) and trained >= CONTINUED
+
+
+def _extrap_copy(m, on: bool):
+    """A packed copy of identifier ``m`` with its residual continued beyond the range (``on``) or clipped."""
+    c = copy.deepcopy(m)
+    c.x_extrap = on
+    c._pack()
+    return c
 # simulation-error training in the selection: at most this many training-record rows × sub-models,
 # summed over the folds and the trained candidates (the best pure backbone is always trained)
 # [choice: a compute budget, the same for every data set; a one-output record of a few thousand
@@ -343,17 +356,17 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
     labels += [f"products:{FROLS_MAX_TERMS}+{i}:one-step" for i in range(len(m.hnfn_candidates))]
     if lag_variants:
         labels += [f"lag {L}" + ("" if lab == "none" else " " + lab) for L in range(n_lag - 1, 0, -1) for lab in block]
-        m.option_terms_ = opt_terms
+    m.option_terms_ = opt_terms  # the product terms of every option of every sub-model
     m.candidate_labels_ = labels
     m.product_terms_ = terms
     return options, terms
 
 
-def _product_residual(i: int, n_res: int | None = None) -> int:
+def _product_residual(i: int, n_res: int) -> int:
     """The residual HNFN candidate of option ``i`` of a product family (``product_options``), or -1
     (``n_res``: the model's number of residual candidates; the options after them are lag variants)."""
     base = 1 + FROLS_MAX_TERMS * len(FROLS_RIDGES)
-    return i - base if i >= base and (n_res is None or i < base + n_res) else -1
+    return i - base if base <= i < base + n_res else -1
 
 
 def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=None, aux=None, lag_of=int, arx_keys=None,
@@ -438,11 +451,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         for i in range(K):
             m = lg.models[i]
             apply(m, lg.options[i], combo)
-            if trained and trained >= CONTINUED:  # the fold models of kind trained − CONTINUED, continued
+            if _is_continued(trained):  # the fold models of kind trained − CONTINUED, continued
                 base = trained - CONTINUED
-                m = copy.deepcopy(fold_models[(key, combo, base)][i] if base else m)
-                m.x_extrap = True
-                m._pack()
+                m = _extrap_copy(fold_models[(key, combo, base)][i] if base else m, True)
                 out.append(m)
             elif trained == ANTECEDENT:  # continues from the candidate's schedule-trained fold model
                 m = copy.deepcopy(fold_models[(key, combo, SCHEDULE)][i])
@@ -587,20 +598,16 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         """A continued form passes the stability guard: in every fold its free run over the fold's
         training records stays finite and is held by the prediction guard no more often than its
         clipped form's (checked only for the forms that would be chosen: the cost of the free runs)."""
-        if not (k[2] and k[2] >= CONTINUED):
+        if not _is_continued(k[2]):
             return True
         for i, m in enumerate(fold_models[k]):
-            tr = pieces(m, fl[i]["train"])
-            flat = copy.deepcopy(m)
-            flat.x_extrap = False
-            flat._pack()
-            if not _continuation_kept(m, flat, tr):
+            if not _continuation_kept(m, _extrap_copy(m, False), pieces(m, fl[i]["train"])):
                 unstable.append(k)
                 return False
         return True
 
     # the lowest CV score (a tie keeps the clipped model), continued forms held to the stability guard
-    b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], bool(k[2]) and k[2] >= CONTINUED)) if stable(k))
+    b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], _is_continued(k[2]))) if stable(k))
     ok = [k for k in ok if k not in unstable]
     chosen = b
     ref_k = (ref_key, zero, False)
@@ -623,7 +630,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     # 6. the chosen structure: the last fold's model (fit on set 1), or refitted on sets 1 + 2
     key, combo, trained = chosen
-    continued = bool(trained) and trained >= CONTINUED
+    continued = _is_continued(trained)
     lg = fitted[key]
     model = lg.models[-1]
     apply(model, lg.options[-1], combo)
@@ -642,9 +649,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             if trained:
                 _train(m, recs, trained)
             if continued:  # kept only under the stability guard on the estimation records (else the clipped model)
-                flat = copy.deepcopy(m)
-                m.x_extrap = True
-                m._pack()
+                flat, m = m, _extrap_copy(m, True)
                 if not _continuation_kept(m, flat, recs):
                     m, refit_flat = flat, True
             model = m
@@ -664,12 +669,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
         **({"continuation": "rejected by the stability guard at the final refit: the residual is clipped"} if refit_flat else {}),
     }
-    if prod_fam and hasattr(model, "option_terms_"):  # (options with lag variants: the terms of each option)
+    if prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
         model.selection_["products"] = {sm.output: list(t[i]) for sm, t, i in zip(model.submodels, model.option_terms_, combo)}
-    elif prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
-        nr = len(FROLS_RIDGES)
-        model.selection_["products"] = {sm.output: list(t[:(i - 1) // nr + 1 if i else 0])
-                                        for sm, t, i in zip(model.submodels, model.product_terms_, combo)}
     n_trained = sum(1 for k in pool if k[2] == SCHEDULE)
     n_ant = sum(1 for k in pool if k[2] == ANTECEDENT)
     if trained:

@@ -911,7 +911,7 @@ class CoupledIdentifier:
         self._unpack()
         return {
             # version 2 only where it is needed (premises), so that older readers keep reading the rest
-            **json_document("CoupledIdentifier", 3 if self.kinematics else 2 if any(sm.premises is not None for sm in self.submodels)
+            **json_document("CoupledIdentifier", FORMAT_VERSION if self.kinematics else 2 if any(sm.premises is not None for sm in self.submodels)
                             else 1, {}),
             "input_names": list(self.input_names),
             "output_names": list(self.output_names),

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from hnfn_auv.hnfn.kernels import _input_gradient_ws, forward_details_r, output_gradients_ws
-from hnfn_auv.ident.kernels import (KIND_AUX, KIND_PRODUCT, clip_prediction, edge_distance, product_output_derivative, sub_hnfn,
+from hnfn_auv.ident.kernels import (KIND_PRODUCT, clip_prediction, edge_distance, product_output_derivative, sub_hnfn,
                                     sub_regressors)
 
 __all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_error", "train_schedule", "supports", "LM_ITERATIONS",
@@ -249,9 +249,9 @@ def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, np
 
 def supports(model) -> bool:
     """Whether the windowed simulation reproduces ``model``: every regressor an input, an output or
-    a product term (``ident.kernels``' kinds 0, 1 and 3-8); models with aux states keep the
-    pseudo-linear training only."""
-    return not model.n_aux and bool(np.all(np.asarray(model._RI)[:, 0] != KIND_AUX))
+    a product term (``ident.kernels``' kinds 0, 1 and 3-8); models with aux states (the only ones
+    with aux regressors, kinds 2 and 9) keep the pseudo-linear training only."""
+    return not model.n_aux
 
 
 def window_plan(n: int, L: int, window: int | None) -> tuple[np.ndarray, np.ndarray]:
@@ -395,7 +395,7 @@ def train_simulation_error(model, recs, window, iterations: int = LM_ITERATIONS,
     inputs live."""
     if not supports(model):
         raise ValueError("simulation-error training: models with aux states are not supported (input, output and product regressors are)")
-    if getattr(model, "x_extrap", False):
+    if model.x_extrap:
         raise ValueError("simulation-error training: the model continues its residual beyond the training range "
                          "(x_extrap); it is trained clipped and continued afterwards")
     pb = _Problem(model, recs, window, range(len(model.submodels)) if subs is None else subs, max_rows, antecedents)
