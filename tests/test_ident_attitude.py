@@ -153,3 +153,18 @@ def test_jacobians_match_finite_differences_and_save_load(model, rec, tmp_path):
     A = aux_of(model, rec)
     np.testing.assert_array_equal(back.predict(rec.tau, rec.nu_meas, A, "free_run"),
                                   model.predict(rec.tau, rec.nu_meas, A, "free_run"))
+
+
+def test_a_bad_model_file_names_the_file_and_field(model, tmp_path):
+    """A model file whose structure fails the identifier's own checks (an unknown kinematics, an
+    aux function of an undeclared state) is a one-line error naming the file and what was expected."""
+    d = model.to_dict()
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps({**d, "kinematics": "rk4"}))
+    with pytest.raises(ValueError, match=r"bad\.json: kinematics must be one of \(None, 'euler'\), got 'rk4'"):
+        CoupledIdentifier.load(p)
+    subs = [dict(s) for s in d["submodels"]]
+    subs[0]["regressors"] = list(subs[0]["regressors"][:-1]) + ["sin(psi)"]
+    p.write_text(json.dumps({**d, "submodels": subs}))
+    with pytest.raises(ValueError, match=r"bad\.json: sub-model 'u': regressor 'sin\(psi\)': 'psi' is not an aux state"):
+        CoupledIdentifier.load(p)

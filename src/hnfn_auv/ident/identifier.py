@@ -945,13 +945,18 @@ class CoupledIdentifier:
 
         check_json_document(d, source, "CoupledIdentifier", FORMAT_VERSION, aliases=("hnfn-auv coupled identifier",))
         try:
-            subs = [SubModelSpec(s["output"], tuple(s["regressors"]), bool(s["increment"]), float(s["eta_w"]), float(s["eta_c"]),
-                                 float(s["eta_s"]), tuple(s["premises"]) if s.get("premises") is not None else None)
-                    for s in d["submodels"]]
-            obj = cls(d["input_names"], d["output_names"], subs, d["dt"], aux=d.get("aux"), hnfn=d.get("hnfn"),
-                      hnfn_per_output=d.get("hnfn_per_output"), guarded=d.get("guarded", True), margin=d.get("margin", 0.5), pairs_only=d.get("pairs_only", True),
-                      x_clip=d.get("x_clip", 1.5), hnfn_candidates=d.get("hnfn_candidates"), backbone=d.get("backbone", False),
-                      y_clip=d.get("y_clip"), x_extrap=bool(d.get("x_extrap", False)), kinematics=d.get("kinematics"))
+            try:  # the structure's own checks (regressor names, aux states, kinematics) name the file too
+                subs = [SubModelSpec(s["output"], tuple(s["regressors"]), bool(s["increment"]), float(s["eta_w"]), float(s["eta_c"]),
+                                     float(s["eta_s"]), tuple(s["premises"]) if s.get("premises") is not None else None)
+                        for s in d["submodels"]]
+                obj = cls(d["input_names"], d["output_names"], subs, d["dt"], aux=d.get("aux"), hnfn=d.get("hnfn"),
+                          hnfn_per_output=d.get("hnfn_per_output"), guarded=d.get("guarded", True), margin=d.get("margin", 0.5),
+                          pairs_only=d.get("pairs_only", True), x_clip=d.get("x_clip", 1.5), hnfn_candidates=d.get("hnfn_candidates"),
+                          backbone=d.get("backbone", False), y_clip=d.get("y_clip"), x_extrap=bool(d.get("x_extrap", False)),
+                          kinematics=d.get("kinematics"))
+            except ValueError as exc:
+                msg = str(exc)
+                raise ValueError(f"{source}: {msg[len('identifier: '):] if msg.startswith('identifier: ') else msg}") from None
             obj.models_ = [HNFNRegressor.from_dict(s["model"], source=f"{source}: sub-model {s['output']!r}") for s in d["submodels"]]
             obj.lin_ = []
             for s, sm in zip(d["submodels"], subs):
