@@ -758,9 +758,8 @@ class CoupledIdentifier:
             n_lin_only = N - nh - self.prod_range_[j].shape[0]
             xo = np.concatenate([np.asarray(m.x_offset_, dtype=float).ravel(), np.zeros(n_lin_only), self.prod_range_[j][:, 0]])
             xs = np.concatenate([np.asarray(m.x_scale_, dtype=float).ravel(), np.ones(n_lin_only), self.prod_range_[j][:, 1]])
-            for q, (kind, idx, lag) in enumerate(self._regs[j]):
-                RI.append((kind, idx, lag))
-                RF.append((xo[q], xs[q], lin[1 + q]))
+            RI.append(np.asarray(self._regs[j], dtype=np.int64).reshape(-1, 3))  # (one array per sub-model, not a tuple per regressor: the selection packs thousands of candidates)
+            RF.append(np.column_stack([xo, xs, lin[1:1 + N]]))
             cs.append(c.ravel())
             ss.append(s.ravel())
             ws.append(W.ravel())
@@ -769,8 +768,8 @@ class CoupledIdentifier:
             wo += 4 * nh * R
         self._SI = SI
         self._SF = SF
-        self._RI = np.ascontiguousarray(np.array(RI, dtype=np.int64).reshape(-1, 3))
-        self._RF = np.ascontiguousarray(np.array(RF, dtype=float).reshape(-1, 3))
+        self._RI = np.ascontiguousarray(np.concatenate(RI).astype(np.int64).reshape(-1, 3))
+        self._RF = np.ascontiguousarray(np.concatenate(RF).astype(float).reshape(-1, 3))
         self._cf = np.ascontiguousarray(np.concatenate(cs))
         self._sf = np.ascontiguousarray(np.concatenate(ss))
         self._wf = np.ascontiguousarray(np.concatenate(ws))
@@ -868,12 +867,39 @@ class CoupledIdentifier:
         st = self._new_state(y0, a0)
         cf, sf, wf = (self._cf, self._sf, self._wf) if inplace else (self._cf.copy(), self._sf.copy(), self._wf.copy())
         Yhat = np.empty_like(Y)
-        count = K.coupled_run(self._SI, self._SF, self._RI, self._RF, cf, sf, wf, self._aux_src, self.dt,
+        SI, RI, RF = self._prediction_layout()
+        count = K.coupled_run(SI, self._SF, RI, RF, cf, sf, wf, self._aux_src, self.dt,
                               st["hy"], st["hm"], st["hu"], st["aux"], st["xprev"], st["base"], st["bmeas"], st["pred"], st["sens"],
                               U, Yfb, Ylearn, Afb, bool(adapt), self.guarded, self.margin, Yhat, 0, self.pairs_only)
         if inplace:
             self.guard_count_ += int(count)
         return Yhat, count
+
+    def _prediction_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(SI, RI, RF)`` for a prediction run (``_run``): the packed layout without the
+        backbone-only terms (products, functions of aux states) whose coefficient is 0 and that
+        the HNFN does not read [choice: speed, measured 2026-12-16 (docs/benchmarks.md): the
+        product family's candidates carry the whole product pool (up to 122 regressors per
+        sub-model) with a few coefficients taken, and their free runs are most of the
+        selection's time]. The same predictions bit for bit: the kernel adds the terms in the
+        same order and a skipped term added exactly 0.0 × (a finite value: the prediction guard
+        ``y_clip`` bounds the fed-back outputs; without it nothing is pruned). Built from the
+        current arrays at every run (they are changed in place by the simulation-error training
+        and ``OnlineIdentifier``), never cached. ``PRUNE_PREDICTION = False`` turns it off."""
+        SI, RI, RF = self._SI, self._RI, self._RF
+        if not (PRUNE_PREDICTION and self.y_clip and self.y_clip > 0):
+            return SI, RI, RF
+        n_all = SI[:, 1]  # (the sub-models' regressors lie one after the other, as _pack lays them out)
+        sub = np.repeat(np.arange(SI.shape[0]), n_all)
+        q = np.arange(RI.shape[0]) - np.repeat(SI[:, 4], n_all)
+        drop = (q >= SI[sub, 7]) & (RI[:, 0] >= K.KIND_PRODUCT) & (RF[:, 2] == 0.0)
+        if not drop.any():
+            return SI, RI, RF
+        keep = ~drop
+        SI = SI.copy()
+        SI[:, 1] = np.bincount(sub[keep], minlength=SI.shape[0])
+        SI[:, 4] = np.concatenate([[0], np.cumsum(SI[:-1, 1])])
+        return SI, np.ascontiguousarray(RI[keep]), np.ascontiguousarray(RF[keep])
 
     # ------------------------------------------------------------------ utilities
     def copy(self) -> "CoupledIdentifier":
@@ -1144,6 +1170,7 @@ RESIDUAL_WINDOW = 20  # residual candidates are also fitted on the backbone's SS
 RESIDUAL_FEEDS = ("one-step", f"sspm{RESIDUAL_WINDOW}", "free-run")
 
 
+PRUNE_PREDICTION = True  # prediction runs skip the zero-coefficient backbone-only terms (CoupledIdentifier._prediction_layout)
 LINEAR_RIDGE = 1e-10  # relative ridge of the linear backbone's columns: numerical safety only (as arx.lstsq_scaled)
 # Ridges tried for the product terms of a sub-model's backbone (``physics_terms``), each scored on
 # data set 2 like every other choice [choice, fixed for every data set]: a one-step least-squares
