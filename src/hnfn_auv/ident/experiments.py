@@ -108,6 +108,59 @@ def _fit(iset: str, recs: Mapping[str, AUVRecord], dt: float, hnfn: Mapping, can
                               products=None if candidates else False)
 
 
+# [choice: the full run's fits (every input set on nominal and on noisy data) are independent and
+# deterministic, so they run one per process on every core, and each worker's model is the one
+# this process would fit, bit for bit (tests/test_ident_speed.py). The workers are forked when this
+# process runs a single thread (they start at once with the compiled kernels loaded, and a user's
+# script needs no ``if __name__ == "__main__"`` guard), else spawned (nothing inherited, one BLAS
+# thread each: the CLI's progress display runs a thread, and forking a threaded process can
+# deadlock). The quick run stays in this process: a worker costs more than its fits]
+FIT_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+def _fit_task(task: tuple) -> tuple[CoupledIdentifier, float]:
+    """One fit of :func:`identify_paper` (a worker's task): the model and its wall time (s)."""
+    t0 = time.perf_counter()
+    model = _fit(*task)
+    return model, time.perf_counter() - t0
+
+
+def _fit_all(tasks: Sequence[tuple], workers: int, say: Callable[[str], None]) -> list[tuple[CoupledIdentifier, float]]:
+    """``_fit_task`` of every task, in order: in this process (``workers`` <= 1 or one task) or on a
+    pool of ``workers`` spawned processes, the longest tasks first (the order of ``tasks``)."""
+    if workers <= 1 or len(tasks) <= 1:
+        out = []
+        for i, task in enumerate(tasks):
+            say(f"training the {task[0]} input set ({i + 1} of {len(tasks)} fits)")
+            out.append(_fit_task(task))
+        return out
+    import multiprocessing as mp
+    import os
+    import threading
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    start = "fork" if threading.active_count() == 1 and "fork" in mp.get_all_start_methods() else "spawn"
+
+    saved = {k: os.environ.get(k) for k in FIT_THREAD_ENV}
+    for k in FIT_THREAD_ENV:  # the workers are spawned with this environment: one thread each
+        os.environ.setdefault(k, "1")
+    try:
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=mp.get_context(start)) as pool:
+            say(f"training {len(tasks)} fits on {min(workers, len(tasks))} processes")
+            futs = {pool.submit(_fit_task, task): i for i, task in enumerate(tasks)}
+            out: list = [None] * len(tasks)
+            for n, fut in enumerate(as_completed(futs)):
+                out[futs[fut]] = fut.result()
+                say(f"{n + 1} of {len(tasks)} fits done")
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return out
+
+
 def _score(rec: AUVRecord, pred: np.ndarray) -> dict[str, float]:
     return nu_rmse(rec.nu[1:], pred[1:])
 
@@ -115,16 +168,25 @@ def _score(rec: AUVRecord, pred: np.ndarray) -> dict[str, float]:
 def identify_paper(quick: bool = False, seed: int = 0, input_sets: Sequence[str] = ("paper", "paper-regressors", "extended"),
                    primary: str = "paper",
                    vehicle: str = "unsw-canberra", dt: float = 0.1, hnfn: Mapping | None = None,
-                   progress: Callable[[str], None] | None = None) -> IdentPaperResult:
+                   progress: Callable[[str], None] | None = None, workers: int | None = None) -> IdentPaperResult:
     """Run the off-line, on-line and robustness experiments (see the module docstring).
 
     ``quick`` trains with fewer BP epochs and DE generations and without the candidate search
     (for tests and quick reproduction runs); every number is still measured, on a cheaper model.
+    ``workers``: processes for the fits (each input set on nominal and on noisy data, independent);
+    default one per core for the full run and 1 (this process) with ``quick``. The models and
+    every number are the same whatever the count.
     """
+    import os
+
     from hnfn_auv.vehicle import load_vehicle
 
     if primary not in input_sets:
         raise ValueError(f"primary input set {primary!r} is not among {list(input_sets)}")
+    if workers is None:
+        workers = 1 if quick else (os.cpu_count() or 1)
+    if int(workers) < 1:
+        raise ValueError(f"workers: expected an integer >= 1, got {workers}")
     say = progress or (lambda msg: None)
     veh = load_vehicle(vehicle)
     spec = ExcitationSpec(dt=dt)
@@ -151,13 +213,18 @@ def identify_paper(quick: bool = False, seed: int = 0, input_sets: Sequence[str]
     models: dict = {}
     preds: dict = {}
     midrun: dict = {}
+    # every input set on nominal and on noisy data (blocked cross-validation over data sets 1 and 2;
+    # the validation records are not sent); the two-set product families (paper, extended) first
+    est = {k: nominal[k] for k in ("set1", "set2")}, {k: noisy[k] for k in ("set1", "set2")}
+    order = sorted(input_sets, key=lambda s: s == "paper-regressors")
+    tasks = [(iset, recs, dt, hn, not quick) for iset in order for recs in est]
+    t0 = time.perf_counter()
+    fits = dict(zip([(iset, i) for iset in order for i in range(2)], _fit_all(tasks, int(workers), say)))
+    timing["train_wall"] = time.perf_counter() - t0
+    timing["train_workers"] = min(int(workers), len(tasks))
     for iset in input_sets:
-        t0 = time.perf_counter()
-        say(f"training the {iset} input set (blocked cross-validation over data sets 1 and 2)")
-        model = _fit(iset, nominal, dt, hn, not quick)
-        say(f"training the {iset} input set on noisy data")
-        model_noise = _fit(iset, noisy, dt, hn, not quick)
-        timing[f"train_{iset}"] = time.perf_counter() - t0
+        (model, t_nom), (model_noise, t_noisy) = fits[(iset, 0)], fits[(iset, 1)]
+        timing[f"train_{iset}"] = t_nom + t_noisy  # (the two fits' own wall times, wherever they ran)
         models[iset] = model
         rules[iset] = model.n_rules
         rules_noise[iset] = model_noise.n_rules
