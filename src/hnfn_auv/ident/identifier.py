@@ -1614,10 +1614,10 @@ class OnlineIdentifier:
                 Wm = m._wf[wo:wo + 4 * nh * R].reshape(4 * nh, R)
                 gW, gc, gs = np.empty((4 * nh, R)), np.empty((R, nh)), np.empty((R, nh))
                 param_gradient_r(x, c, s, Wm, R, float(m._SF[j, 0]), float(m._SF[j, 1]), gW, gc, gs)
-                if m.x_extrap and m.x_clip > 0 and not np.all(ins[:nh]):
+                d = np.empty(nh)  # how far each HNFN regressor lies beyond the clip (the kernels' own formula)
+                if K.edge_distance(m._SF, m._RF, j, ro, nh, xs, v, ins, d):
                     # the continued residual H(x_c) + d·∇H(x_c): its parameter gradient adds the
                     # derivative of ∂H/∂θ along d (a central difference, as ``kernels.edge_curvature``)
-                    d = np.where(ins[:nh] == 0.0, (v[:nh] - m._RF[ro:ro + nh, 0]) / m._RF[ro:ro + nh, 1] - xs[:nh], 0.0)
                     t = 1e-4 / float(np.max(np.abs(d)))
                     g2 = [(np.empty((4 * nh, R)), np.empty((R, nh)), np.empty((R, nh))) for _ in range(2)]
                     for sg, (a1, a2, a3) in zip((1.0, -1.0), g2):
