@@ -6,8 +6,9 @@ kept, including the cost of that choice (one fold vetoes a candidate that wins o
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from hnfn_auv.ident.crossval import admissible_errors, select_cv
+from hnfn_auv.ident.crossval import admissible_errors, select_cv, vetoes
 from hnfn_auv.ident.frols import product_pool
 from hnfn_auv.ident.from_logs import backbone_identifier
 from hnfn_auv.ident.identifier import SELECTION_TOLERANCE
@@ -73,3 +74,36 @@ def test_select_cv_chooses_among_the_every_fold_admissible_only():
     arx_cv = tried["lag 1 [none,none]"]["cv_score"]
     vetoed = [r for r in tried.values() if not r["admissible"] and r["cv_score"] < 0.92 * arx_cv]
     assert vetoed and all(np.max(np.array(r["fold_nrmse"]) / ref) > 1 + SELECTION_TOLERANCE for r in vetoed)
+    # what was refused is reported (selection_["vetoed"]): consistent with the CV record (here the
+    # chosen candidate's CV score is below every refused one's, so nothing is listed)
+    ve = model.selection_["vetoed"]
+    beat = [k for k, r in tried.items() if not r["admissible"] and not r.get("unstable") and r["cv_score"] < ch["cv_score"]]
+    assert (ve["best"] is None) == (not beat)
+    if not beat:
+        assert all(v is None for v in ve["per_output"].values())
+    else:
+        assert ve["best"]["candidate"] == min(beat, key=lambda k: tried[k]["cv_score"])
+
+
+def test_vetoes_name_the_fold_and_output_of_the_refusal():
+    """``vetoes`` by hand: three outputs, four folds; candidates keyed (structure, combo, training)."""
+    ref = np.array([[0.5, 0.4, 0.3], [0.3, 0.2, 0.2], [0.45, 0.35, 0.2], [0.6, 0.25, 0.3]])
+    E = {("L", (0, 0, 0), 0): ref,  # the reference (chosen)
+         ("L", (2, 0, 0), 0): ref * [[1.57, 0.8, 1.0], [0.5, 1.0, 1.0], [0.8, 1.0, 1.0], [1.0, 1.0, 1.0]],  # u alone, fold 0 vetoes
+         ("L", (0, 3, 0), 0): ref * [[0.9, 0.5, 1.0], [1.0, 1.2, 1.0], [1.0, 0.9, 1.04], [1.0, 0.8, 1.0]],  # v alone, fold 1 on v
+         ("L", (0, 0, 1), 2): ref * [[1.52, 1.0, 0.7], [1.0, 0.7, 0.9], [1.0, 1.0, 0.8], [1.0, 1.0, 0.9]],  # r, trained: not "alone"
+         ("L", (0, 1, 1), 0): ref * [[1.0, np.inf, 0.5], [1.0, 0.5, 0.5], [1.0, 0.5, 0.5], [1.0, 0.5, 0.5]],  # diverged in fold 0
+         ("L", (1, 0, 0), 0): ref * 1.005}  # admissible (within 1 %)
+    score = {("L", (0, 0, 0), 0): 0.40, ("L", (2, 0, 0), 0): 0.37, ("L", (0, 3, 0), 0): 0.35, ("L", (0, 0, 1), 2): 0.36,
+             ("L", (0, 1, 1), 0): 0.30, ("L", (1, 0, 0), 0): 0.399}
+    adm = {("L", (0, 0, 0), 0), ("L", (1, 0, 0), 0)}
+    ve = vetoes(E, score, adm, ref, ("L", (0, 0, 0), 0), lambda k: str(k), ("u", "v", "r"))
+    assert ve["best"]["candidate"] == str(("L", (0, 1, 1), 0)) and ve["best"]["diverged"] and ve["best"]["ratio_to_arx"] is None
+    assert (ve["best"]["fold"], ve["best"]["output"]) == (0, "v")
+    u, v, r = (ve["per_output"][n] for n in ("u", "v", "r"))
+    assert (u["fold"], u["output"], u["ratio_to_arx"]) == (0, "u", pytest.approx(1.57))
+    assert (v["fold"], v["output"], v["ratio_to_arx"]) == (1, "v", pytest.approx(1.2))
+    assert v["fold_max_ratio"] == pytest.approx([1.0, 1.2, 1.04, 1.0])
+    assert r is None  # the r candidate is trained (moves every backbone), the diverged one changes v and r
+    # nothing listed when the chosen candidate has the lowest score
+    assert vetoes(E, score, adm, ref, ("L", (0, 1, 1), 0), str, ("u", "v", "r")) == {"best": None, "per_output": dict.fromkeys("uvr")}

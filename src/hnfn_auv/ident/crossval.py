@@ -78,7 +78,7 @@ from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, 
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
-           "admissible_errors", "blocked_folds", "select_cv", "reference_arx"]
+           "admissible_errors", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
@@ -183,6 +183,37 @@ def _continuation_kept(cont, flat, recs) -> bool:
     c1, ok1 = _guard(cont, recs)
     c0, ok0 = _guard(flat, recs)
     return ok1 and (c1 <= c0 or not ok0)
+
+
+def vetoes(E_of: dict, score_of: dict, admissible: set, ref_E, chosen, label: Callable, names) -> dict:
+    """Why the selection did not take more (``selection_["vetoed"]`` in ``metrics.json``): among the
+    candidates with a lower CV score than the chosen one that the admissibility refused, the best
+    overall (``"best"``) and, per output, the best that changes that output's sub-model alone
+    (``"per_output"``: as fitted or continued, every other sub-model the linear backbone; None
+    where no such candidate beat the chosen one), each with the fold and
+    output where its held-block error is worst against the ARX reference's and that ratio (the
+    veto; ``None`` with ``"diverged"`` where a free run did not stay finite) and each fold's largest
+    ratio. ``E_of``: candidate key -> (folds × outputs) held-block errors, keys (structure key,
+    combo, training); ``admissible``: the keys not to list (the admissible ones, and the continued
+    forms the stability guard refused, marked ``"unstable"`` in ``tried``). [choice: a user whose
+    model came out as ARX sees what was refused and where, not a silent "none"]"""
+    beat = [k for k in E_of if k not in admissible and score_of[k] < score_of[chosen]]
+    R_ref = np.asarray(ref_E, dtype=float)
+
+    def worst(k):
+        R = np.asarray(E_of[k], dtype=float) / R_ref
+        bad = ~np.isfinite(R)
+        f, o = np.argwhere(bad)[0] if bad.any() else np.unravel_index(int(np.argmax(R)), R.shape)
+        return {"candidate": label(k), "cv_score": float(score_of[k]), "fold": int(f), "output": names[int(o)],
+                "ratio_to_arx": None if bad.any() else float(R[f, o]), **({"diverged": True} if bad.any() else {}),
+                "fold_max_ratio": [None if not np.all(np.isfinite(r)) else float(np.max(r)) for r in R]}
+
+    per = {}
+    for j, n in enumerate(names):
+        # as fitted (or continued): a trained candidate's schedule moves every sub-model's backbone
+        alone = [k for k in beat if k[1][j] and not any(i for jj, i in enumerate(k[1]) if jj != j) and not (k[2] or 0) % CONTINUED]
+        per[n] = worst(min(alone, key=lambda k: score_of[k])) if alone else None
+    return {"best": worst(min(beat, key=lambda k: score_of[k])) if beat else None, "per_output": per}
 
 
 def reference_arx(model, Y_est, U_est, Y_set1, U_set1):
@@ -668,6 +699,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
         **({"continuation": "rejected by the stability guard at the final refit: the residual is clipped"} if refit_flat else {}),
+        "vetoed": vetoes(pool, {k: r[0] for k, r in rows.items()}, set(ok) | set(unstable), ref_E, chosen, label, model.output_names),
     }
     if prod_fam:  # the product terms each sub-model's backbone took (forward selection on the final fit's records)
         model.selection_["products"] = {sm.output: list(t[i]) for sm, t, i in zip(model.submodels, model.option_terms_, combo)}
