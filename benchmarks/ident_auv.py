@@ -215,6 +215,7 @@ def bench_log(name, log, say, validation=None):
                                "fit_s": None, "orders": [arx2.na, arx2.nb]},
     }
     out["HNFN"]["cv_best_products"] = _best_product_candidate(st)
+    out["HNFN"]["cv_vetoed"] = st.get("selection", {}).get("vetoed")  # what the admissibility refused, and where
     if len(PV) > 1:  # several validation records: each one's free run as well
         for key, f in (("HNFN", lambda p: res.model.predict(p.U, p.Y, None, "free_run", n_initial=k0)),
                        ("ARX", lambda p: res.arx.simulate(p.Y, p.U, "free_run", n_initial=k0))):
@@ -278,6 +279,23 @@ def _best_product_candidate(st) -> dict | None:
     ratio = (np.array(prods[k]["fold_nrmse"]) / np.array(arx["fold_nrmse"])).tolist()
     return {"candidate": k, "cv_score": prods[k]["cv_score"], "cv_score_arx": arx["cv_score"], "admissible": prods[k]["admissible"],
             "fold_ratio_to_arx": ratio}
+
+
+def _veto_lines(ve) -> list[str]:
+    """The selection's refusals (``selection.vetoed``) as Markdown list lines: per output the best
+    candidate changing that sub-model alone that beat the chosen CV score and was refused, where."""
+    if not ve:
+        return []
+    out = []
+    for name, v in [("any", ve.get("best"))] + list(ve.get("per_output", {}).items()):
+        if v is None:
+            out.append(f"- refused ({name}): none with a lower CV score than the chosen candidate")
+            continue
+        why = "diverged" if v.get("diverged") else f"{v['ratio_to_arx']:.3f} x ARX"
+        folds = ", ".join("diverged" if r is None else f"{r:.3f}" for r in v["fold_max_ratio"])
+        out.append(f"- refused ({name}): {v['candidate']} (CV {v['cv_score']:.4f}): fold {v['fold']} output {v['output']} "
+                   f"{why}; worst ratio per fold {folds}")
+    return out
 
 
 def _logdata(name, U, Y, dt, inputs, outputs, t0=0.0):
@@ -508,6 +526,8 @@ def main(argv=None):
         print(_md_table(results[key]) + "\n")
         for w in results[key].get("warnings", []):
             print(f"- warning: {w}")
+        for line in _veto_lines(results[key]["models"].get("HNFN", {}).get("cv_vetoed")):
+            print(line)
         print()
     if "speed_identify" in results:
         print(f"hnfn-auv identify, 10 000 x 4 in x 3 out: {results['speed_identify']}")
