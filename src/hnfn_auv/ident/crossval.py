@@ -98,19 +98,40 @@ _TRAINED_LABEL = {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulat
 CONTINUED = 10
 CV_CONTINUED = True      # offer the continued forms (False: every residual flat beyond its range, as before 2026-12-16, 16 UTC)
 _TRAINED_LABEL.update({CONTINUED + t: lab + " +continued" for t, lab in list(_TRAINED_LABEL.items())})
+# every candidate of a model without aux states (the log identifier's, product families included)
+# also competes with its *inputs held* at the edge of their training range: the same fold models
+# (as fitted, trained or continued), flat beyond the data in every input instead of continuing
+# linearly as ARX does (``CoupledIdentifier.u_hold``); kind HELD + t is kind t held [choice: which
+# extrapolation in an input is right is, like the residual's, an empirical question that only the
+# held blocks that leave their training folds' input range can answer; a tie keeps the linear
+# continuation, so on records whose held blocks stay inside the range nothing changes]
+HELD = 100
+CV_HELD = True           # offer the input-held forms (False: every input continues linearly, as before)
+_TRAINED_LABEL.update({HELD + t: lab + " +inputs held" for t, lab in list(_TRAINED_LABEL.items())})
 
 
 def _is_continued(trained) -> bool:
-    """Whether a candidate's training kind is a continued form (kind ``CONTINUED`` + t)."""
-    return bool(trained) and trained >= CONTINUED
+    """Whether a candidate's training kind is a continued form (kind ``CONTINUED`` + t, or its held form)."""
+    return bool(trained) and trained % HELD >= CONTINUED
+
+
+def _is_held(trained) -> bool:
+    """Whether a candidate's training kind is an input-held form (kind ``HELD`` + t)."""
+    return bool(trained) and trained >= HELD
+
+
+def _packed_copy(m, **attrs):
+    """A packed copy of identifier ``m`` with ``attrs`` set (``x_extrap``, ``u_hold``)."""
+    c = copy.deepcopy(m)
+    for k, v in attrs.items():
+        setattr(c, k, v)
+    c._pack()
+    return c
 
 
 def _extrap_copy(m, on: bool):
     """A packed copy of identifier ``m`` with its residual continued beyond the range (``on``) or clipped."""
-    c = copy.deepcopy(m)
-    c.x_extrap = on
-    c._pack()
-    return c
+    return _packed_copy(m, x_extrap=on)
 # simulation-error training in the selection: at most this many training-record rows × sub-models,
 # summed over the folds and the trained candidates (the best pure backbone is always trained)
 # [choice: a compute budget, the same for every data set; a one-output record of a few thousand
@@ -451,7 +472,11 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         for i in range(K):
             m = lg.models[i]
             apply(m, lg.options[i], combo)
-            if _is_continued(trained):  # the fold models of kind trained − CONTINUED, continued
+            if _is_held(trained):  # the fold models of kind trained − HELD, inputs held
+                base = trained - HELD
+                m = _packed_copy(fold_models[(key, combo, base)][i] if base else m, u_hold=True)
+                out.append(m)
+            elif _is_continued(trained):  # the fold models of kind trained − CONTINUED, continued
                 base = trained - CONTINUED
                 m = _extrap_copy(fold_models[(key, combo, base)][i] if base else m, True)
                 out.append(m)
@@ -576,6 +601,11 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         for key, combo, _ in prods[:CV_PRODUCT_TRAIN_TOP]:
             say(f"lag {key[0]} products: simulation-error training (whole schedule) in every fold")
             add(key, combo, SCHEDULE)
+    # (f) every candidate so far (models without aux states) with its inputs held at their range
+    #     (no refit, no training: the fold models above; ``HELD``)
+    for key, combo, trained in [k for k in pool if CV_HELD and supports(fitted[k[0]].models[0])
+                                and np.isfinite(summary(pool[k])[0])]:
+        add(key, combo, HELD + (trained or 0))
 
     # 5. choice: the admissible candidate with the lowest CV score
     def n_params(key, combo):
@@ -606,8 +636,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                 return False
         return True
 
-    # the lowest CV score (a tie keeps the clipped model), continued forms held to the stability guard
-    b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], _is_continued(k[2]))) if stable(k))
+    # the lowest CV score (a tie keeps the clipped model and the inputs' linear continuation),
+    # continued forms held to the stability guard
+    b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], _is_continued(k[2]), _is_held(k[2]))) if stable(k))
     ok = [k for k in ok if k not in unstable]
     chosen = b
     ref_k = (ref_key, zero, False)
@@ -630,11 +661,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     # 6. the chosen structure: the last fold's model (fit on set 1), or refitted on sets 1 + 2
     key, combo, trained = chosen
-    continued = _is_continued(trained)
+    continued, held_inputs = _is_continued(trained), _is_held(trained)
+    trained = trained % HELD
     lg = fitted[key]
     model = lg.models[-1]
     apply(model, lg.options[-1], combo)
-    if trained:
+    if chosen[2]:  # trained, continued or held: the last fold's model of that form
         model = last_trained[chosen]
     trained = trained - CONTINUED if continued else trained
     refit_flat = False  # the chosen continued form failed the stability guard at the final refit
@@ -652,6 +684,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                 flat, m = m, _extrap_copy(m, True)
                 if not _continuation_kept(m, flat, recs):
                     m, refit_flat = flat, True
+            if held_inputs:  # held at the whole estimation record's input range
+                m = _packed_copy(m, u_hold=True)
             model = m
     model.hnfn_candidates = list(model.hnfn_candidates)
     nf = len(RESIDUAL_FEEDS)

@@ -129,7 +129,8 @@ class CoupledIdentifier:
     def __init__(self, input_names: Sequence[str], output_names: Sequence[str], submodels: Sequence[SubModelSpec], dt: float,
                  aux: Mapping[str, str] | None = None, hnfn: Mapping | None = None, hnfn_per_output: Mapping[str, Mapping] | None = None,
                  guarded: bool = True, margin: float = 0.5, pairs_only: bool = True, x_clip: float = 1.5, hnfn_candidates: Sequence[Mapping] | None = None,
-                 backbone: bool = False, y_clip: float | None = None, x_extrap: bool = False, kinematics: str | None = None):
+                 backbone: bool = False, y_clip: float | None = None, x_extrap: bool = False, kinematics: str | None = None,
+                 u_hold: bool = False):
         self.input_names = tuple(input_names)
         self.output_names = tuple(output_names)
         self.aux = dict(aux or {})
@@ -142,6 +143,9 @@ class CoupledIdentifier:
         # beyond the clip range the residual HNFN is flat (False) or continued to first order
         # (True: its tangent plane at the edge, ``kernels.edge_distance``)
         self.x_extrap = bool(x_extrap)
+        # beyond its training range an input (among the HNFN's regressors) continues linearly in the
+        # backbone (False, ARX's extrapolation) or is held at the edge (True: the whole model flat in it)
+        self.u_hold = bool(u_hold)
         self.pairs_only = bool(pairs_only)
         self.hnfn_candidates = [dict(c) for c in (hnfn_candidates or [])]
         self.backbone = bool(backbone)
@@ -752,7 +756,7 @@ class CoupledIdentifier:
             SI[j] = [self.output_names.index(sm.output), N, R, int(sm.increment), ro, co, wo, nh]
             lin = np.asarray(lins[j], dtype=float).ravel()
             SF[j] = [float(m.eps), float(m.frequency), float(m.y_offset_), float(m.y_scale_), sm.eta_w, sm.eta_c, sm.eta_s, self.x_clip,
-                     lin[0], self.y_clip, float(self.x_extrap)]
+                     lin[0], self.y_clip, float(self.x_extrap), float(self.u_hold)]
             # the HNFN's scaling, then the product terms' ranges (they enter the backbone only)
             # (regressors outside the premises that enter the backbone only are not normalised: 0, 1)
             n_lin_only = N - nh - self.prod_range_[j].shape[0]
@@ -923,6 +927,7 @@ class CoupledIdentifier:
             "x_clip": self.x_clip,
             "y_clip": self.y_clip,
             **({"x_extrap": True} if self.x_extrap else {}),
+            **({"u_hold": True} if self.u_hold else {}),
             "backbone": self.backbone,
             "pairs_only": self.pairs_only,
             "hnfn_candidates": [_jsonable_kwargs(c) for c in self.hnfn_candidates],
@@ -953,7 +958,7 @@ class CoupledIdentifier:
                           hnfn_per_output=d.get("hnfn_per_output"), guarded=d.get("guarded", True), margin=d.get("margin", 0.5),
                           pairs_only=d.get("pairs_only", True), x_clip=d.get("x_clip", 1.5), hnfn_candidates=d.get("hnfn_candidates"),
                           backbone=d.get("backbone", False), y_clip=d.get("y_clip"), x_extrap=bool(d.get("x_extrap", False)),
-                          kinematics=d.get("kinematics"))
+                          kinematics=d.get("kinematics"), u_hold=bool(d.get("u_hold", False)))
             except ValueError as exc:
                 msg = str(exc)
                 raise ValueError(f"{source}: {msg[len('identifier: '):] if msg.startswith('identifier: ') else msg}") from None

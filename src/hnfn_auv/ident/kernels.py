@@ -13,7 +13,7 @@ Flat layout (all C-contiguous)
                            regressor offset, c/σ offset, W offset, n_hnfn: how many of the first
                            regressors the HNFN reads (its premises); the others (product terms,
                            regressors outside the premises) enter the linear backbone only]
-``SF (n_sub, 11) float64`` [eps, freq, y_offset, y_scale, eta_w, eta_c, eta_sigma, x_clip, lin0, y_clip, x_extrap]
+``SF (n_sub, 12) float64`` [eps, freq, y_offset, y_scale, eta_w, eta_c, eta_sigma, x_clip, lin0, y_clip, x_extrap, u_hold]
                           x_clip > 0 limits every normalised regressor of the HNFN to [−x_clip, x_clip],
                           so a model fed its own predictions never evaluates its expansion far outside
                           the domain it was trained on [choice]; beyond it the residual is flat (its
@@ -22,7 +22,11 @@ Flat layout (all C-contiguous)
                           plane at the edge; the expansion's sin/cos terms are never evaluated outside
                           the range, ``edge_distance``); y_clip > 0 keeps every prediction
                           inside ±y_clip (normalised) of its own fed-back regressor's training range
-                          (if it has one), a divergence guard; 0 disables each.
+                          (if it has one), a divergence guard; 0 disables each. u_hold = 1: every
+                          input among the HNFN's regressors is held at the edge of its training range
+                          (±x_clip of its scaling) before the backbone and the HNFN read it, so beyond
+                          the data the model is flat in that input (backbone and residual alike) and
+                          its sensitivity to it is 0; u_hold = 0: the backbone continues linearly.
 ``RI (n_reg, 3) int64``   [kind (0 input, 1 output, 2 auxiliary, 3 product ỹ_a ỹ_b, 4 |ỹ_a| ỹ_b, 5-7 the
                           products with inputs, 8 degree 3 ỹ_a ỹ_b ỹ_c, 9 a function of aux states), index, lag
                           (for 3-7: index a, and b in the lag slot; for 8: a, and b·ny + c in the lag
@@ -68,7 +72,7 @@ __all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PR
            "KIND_YU_PRODUCT", "KIND_TRIPLE", "KIND_AUX_FUNCTION", "SI_COLUMNS", "SF_COLUMNS"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
-SF_COLUMNS = 11  # columns of SF (layout above)
+SF_COLUMNS = 12  # columns of SF (layout above)
 
 KIND_INPUT = 0
 KIND_OUTPUT = 1
@@ -160,12 +164,23 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
                 v = vhi
             elif v < vlo:
                 v = vlo
+        held = False
+        if kind == KIND_INPUT and q < N and lim > 0.0 and SF[j, 11] != 0.0:
+            # u_hold: the input held at the edge of its training range (flat beyond the data)
+            vhi = RF[ro + q, 0] + lim * RF[ro + q, 1]
+            vlo = RF[ro + q, 0] - lim * RF[ro + q, 1]
+            if v > vhi:
+                v = vhi
+                held = True
+            elif v < vlo:
+                v = vlo
+                held = True
         raw[q] = v
         lin += RF[ro + q, 2] * v
         if q >= N:
             continue
         xq = (v - RF[ro + q, 0]) / RF[ro + q, 1]
-        inside[q] = 1.0
+        inside[q] = 0.0 if held else 1.0
         if lim > 0.0:
             if xq > lim:
                 xq = lim
@@ -461,7 +476,8 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
         if want_sens:
             for q in range(N_all):  # the backbone's part: the coefficient of each input at lag 0
                 if RI[ro + q, 0] == 0 and RI[ro + q, 2] == 0:
-                    sens[o, RI[ro + q, 1]] += RF[ro + q, 2]
+                    if raw_w[q] == hu[0, RI[ro + q, 1]]:  # (an input held at its range, u_hold, does not move it)
+                        sens[o, RI[ro + q, 1]] += RF[ro + q, 2]
                     if q < N:
                         direct = True
                 elif KIND_UU_PRODUCT <= RI[ro + q, 0] <= KIND_YU_PRODUCT and RF[ro + q, 2] != 0.0:
@@ -486,7 +502,7 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
                     edge_curvature(x, c, s, W, R, SF[j, 0], SF[j, 1], d_w, N, xs_w, gp_w, gm_w, phi_w[:M],
                                    gc_w[:N].reshape((1, N)), L_w[:R * N].reshape((R, N)), F_w[:R], Fn_w[:R], yj_w[:R], hd_w)
                 for q in range(N):
-                    if RI[ro + q, 0] == 0 and RI[ro + q, 2] == 0:
+                    if RI[ro + q, 0] == 0 and RI[ro + q, 2] == 0 and raw_w[q] == hu[0, RI[ro + q, 1]]:
                         dq = gx[q] + inside[q] * hd_w[q] if ext else inside[q] * gx[q]
                         sens[o, RI[ro + q, 1]] += SF[j, 3] * dq / RF[ro + q, 1]
         else:
