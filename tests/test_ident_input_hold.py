@@ -9,6 +9,7 @@ import pytest
 
 from hnfn_auv.ident.from_logs import backbone_identifier
 from hnfn_auv.ident.identifier import CoupledIdentifier
+from test_ident_continuation import model  # noqa: F401  (a lag-1 backbone + one-step residual on a saturating system)
 
 
 def _record(n, rng, f, wide=0, amp=2.5):
@@ -27,19 +28,6 @@ def _held(m, on=True):
     c.u_hold = on
     c._pack()
     return c
-
-
-@pytest.fixture(scope="module")
-def model():
-    rng = np.random.default_rng(3)
-    u, y = _record(1000, rng, lambda v: np.tanh(2.0 * v) + 0.3 * v * v)
-    m = backbone_identifier(("u",), ("y",), 1.0, 1)
-    recs = m._records(u, y, None)
-    m.fit(u, y, None)
-    m.models_[0] = m.residual_options(recs)[0][1]  # a one-step residual fit
-    m._pack()
-    assert np.any(m.models_[0].weights_)
-    return m
 
 
 def _edges(m):
