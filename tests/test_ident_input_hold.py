@@ -63,8 +63,10 @@ def test_an_input_beyond_its_range_is_held_at_the_edge(model):
 
 def test_held_inputs_persist(model):
     h = _held(model)
-    d = CoupledIdentifier.from_dict(h.to_dict())
+    doc = h.to_dict()
+    d = CoupledIdentifier.from_dict(doc)
     assert d.u_hold and "u_hold" not in model.to_dict()
+    assert doc["format_version"] == 4 and model.to_dict()["format_version"] < 4  # older readers refuse it
     rng = np.random.default_rng(9)
     u, y = _record(200, rng, np.tanh, wide=200)
     np.testing.assert_array_equal(d.predict(u, y, None, "free_run"), h.predict(u, y, None, "free_run"))

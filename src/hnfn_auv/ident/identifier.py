@@ -40,8 +40,10 @@ __all__ = ["SubModelSpec", "CoupledIdentifier", "OnlineIdentifier", "FORMAT_VERS
 
 # version 1 files without 'linear' / 'backbone' fields load as the HNFN-only family; version 2 adds
 # the sub-models' 'premises' (written only by models that have them); version 3 the aux states'
-# 'kinematics' (written only by models that propagate them by the Euler kinematics)
-FORMAT_VERSION = 3
+# 'kinematics' (written only by models that propagate them by the Euler kinematics); version 4
+# 'u_hold' (written only by models whose inputs are held at their training range: a reader that
+# ignored it would extrapolate those inputs linearly, a silently different model)
+FORMAT_VERSION = 4
 KINEMATICS = (None, "euler")
 _AUX_FUNC = re.compile(r"^(sin|cos)\((\w+)\)(?:cos\((\w+)\))?$")
 
@@ -915,8 +917,8 @@ class CoupledIdentifier:
         self._unpack()
         return {
             # version 2 only where it is needed (premises), so that older readers keep reading the rest
-            **json_document("CoupledIdentifier", FORMAT_VERSION if self.kinematics else 2 if any(sm.premises is not None for sm in self.submodels)
-                            else 1, {}),
+            **json_document("CoupledIdentifier", FORMAT_VERSION if self.u_hold else 3 if self.kinematics
+                            else 2 if any(sm.premises is not None for sm in self.submodels) else 1, {}),
             "input_names": list(self.input_names),
             "output_names": list(self.output_names),
             "aux": dict(self.aux),
