@@ -88,7 +88,7 @@ def test_the_comparisons_cost_scales_pitch_and_yaw_to_the_planned_reference():
     from hnfn_auv.sim.runner import run_closed_loop
 
     cfg = C.ComparisonConfig.quick(tuning_duration=20.0)
-    obj = C.comparison_objective(cfg)
+    obj = C.comparison_objective(cfg).parts[0]  # the nominal plant's part of the robust objective
     assert obj.angle_scales_deg == C.COMPARISON_ANGLE_SCALES_DEG == (0.25, 2.0)
     assert "e_theta/0.25deg" in C.comparison_cost_description() and "e_psi/2deg" in C.comparison_cost_description()
     res = run_closed_loop(obj.scenario, "pid", progress=False, vehicle=obj.vehicle)

@@ -92,10 +92,11 @@ def test_every_tuned_kind_spends_the_same_counted_evaluations(monkeypatch):
                                                       "hnfn_2dof": {"HNFN2DOF"}, "hnfn_mpc": {"HNFNMPC"}}
 
 
-def test_tuning_flies_only_the_nominal_tuning_path(monkeypatch):
+def test_tuning_flies_only_the_tuning_path_on_its_two_plants(monkeypatch):
     """Every closed-loop run of the tuning (the PID's, stage 1's training run, the HNFN's stage 2, a
-    model-based controller's) flies the tuning scenario: nominal plant, its own path and seed, never
-    a test condition or a test seed."""
+    model-based controller's) flies the tuning scenario, its own path and seed, never a test condition
+    or a test seed: each evaluation on the nominal plant and on the perturbed plant, whose changes
+    are none of a test condition's."""
     import hnfn_auv.sim.cost as cost_mod
     import hnfn_auv.sim.runner as runner_mod
     from hnfn_auv.control.base import read_controller_file
@@ -113,11 +114,49 @@ def test_tuning_flies_only_the_nominal_tuning_path(monkeypatch):
     base, _ = read_controller_file("pid-default")
     C.tune_task({"kind": "pid+hnfn", "cfg": cfg.model_dump(mode="json"), "pid_base": base})
     C.tune_task({"kind": "hnfn_2dof", "cfg": cfg.model_dump(mode="json"), "identifier": SHIPPED_MODEL})
-    assert len(flown) == 3 * cfg.evaluations + 1  # PID, stage 2, 2-DOF, and stage 1's training run
+    # PID, stage 2, 2-DOF: two plants per evaluation; and stage 1's training run (nominal)
+    assert len(flown) == 2 * 3 * cfg.evaluations + 1
     tuning = C.tuning_scenario(cfg).model_dump()
-    assert all(sc.model_dump() == tuning for sc in flown)
+    perturbed = C.perturbed_tuning_scenario(cfg).model_dump()
+    kinds = [("nominal" if sc.model_dump() == tuning else "perturbed" if sc.model_dump() == perturbed else "other")
+             for sc in flown]
+    assert kinds.count("other") == 0 and kinds.count("perturbed") == 3 * cfg.evaluations
+    p = C.perturbed_tuning_scenario(cfg)
+    plant = ("faults", "damping_variation_pct", "hydro_variation_pct", "cg_shift", "current", "sensors")
+    nominal_sc = C.tuning_scenario(cfg)
+    assert p.path == nominal_sc.path and p.seed == nominal_sc.seed and p.duration == nominal_sc.duration
+    assert p.current == nominal_sc.current and p.sensors == nominal_sc.sensors  # current and noise: nominal
+    test_nominal = C.condition_scenario("nominal", 0, cfg)
+    for cond in C.CONDITIONS:  # the perturbed plant has none of a test condition's changes
+        t = C.condition_scenario(cond, 0, cfg)
+        changed = [f for f in plant if getattr(t, f) != getattr(test_nominal, f)]
+        assert len(changed) == (cond != "nominal"), cond
+        assert all(getattr(p, f) != getattr(t, f) for f in changed), cond
     sc = flown[0]
     assert sc.name == "compare-tuning" and not sc.faults and sc.damping_variation_pct == 0 == sc.hydro_variation_pct
     assert sc.current.model_dump() == type(sc.current)().model_dump() and tuple(sc.cg_shift) == (0.0, 0.0, 0.0)
     tests = [C.condition_scenario(c, s, cfg) for c in C.CONDITIONS for s in range(C.ComparisonConfig().seeds)]
     assert all(sc.seed != t.seed and sc.path != t.path for t in tests)
+
+
+def test_the_robust_objective_is_the_mean_over_the_two_plants():
+    """comparison_objective: J on the nominal plant and J on the perturbed plant, averaged; each part
+    equals its scenario's own J; robust_tuning=False gives the nominal J alone."""
+    from hnfn_auv.control.base import ControllerContext, read_controller_file
+    from hnfn_auv.control.pid import pid_from_config
+    from hnfn_auv.sim.cost import closed_loop_cost
+    from hnfn_auv.sim.runner import run_closed_loop
+
+    cfg = C.ComparisonConfig.quick(tuning_duration=15.0)
+    obj = C.comparison_objective(cfg)
+    base, _ = read_controller_file("pid-default")
+    ctx, veh = C._context(C.tuning_scenario(cfg))
+    pid = pid_from_config({k: v for k, v in base.items() if k != "provenance"}, ctx, "<test>")
+    j = obj(pid)
+    by_hand = [closed_loop_cost(run_closed_loop(sc, pid, progress=False, vehicle=veh, metrics=False),
+                                angle_scales_deg=C.COMPARISON_ANGLE_SCALES_DEG)
+               for sc in (C.tuning_scenario(cfg), C.perturbed_tuning_scenario(cfg))]
+    assert obj.last == pytest.approx(by_hand, rel=1e-12) and j == pytest.approx(np.mean(by_hand), rel=1e-12)
+    assert by_hand[1] != pytest.approx(by_hand[0], rel=1e-3)  # the perturbation changes the flight
+    nominal_only = C.comparison_objective(cfg.model_copy(update={"robust_tuning": False}))
+    assert nominal_only(pid) == pytest.approx(by_hand[0], rel=1e-12)

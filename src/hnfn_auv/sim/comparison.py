@@ -9,7 +9,8 @@ experiment asks whether a controller is better than a well-tuned PID, and by how
   depend on the controller.
 - **Tuning**: every tuned controller goes through :func:`tune_for_comparison`: the same cost
   (:func:`hnfn_auv.sim.cost.closed_loop_cost` with the angle scales :data:`COMPARISON_ANGLE_SCALES_DEG`), the same number of closed-loop evaluations, on the
-  tuning path ``compare-tuning`` with the nominal plant (never a test path). The PID tunes its nine
+  tuning path ``compare-tuning`` (never a test path), J averaged over the nominal plant and one perturbed
+  plant that no test condition has (:data:`TUNING_PERTURBATION`). The PID tunes its nine
   gains; the HNFN its stage-2 factors (stage 1 from the tuned PID's data on the tuning path, as in
   the paper); the model-based controllers their tunable vectors.
 - **Conditions** (:data:`CONDITIONS`): nominal, pump effectiveness ×0.4, damping −50 %, a
@@ -44,6 +45,8 @@ __all__ = [
     "ComparisonConfig",
     "condition_scenario",
     "tuning_scenario",
+    "perturbed_tuning_scenario",
+    "TUNING_PERTURBATION",
     "comparison_objective",
     "tune_for_comparison",
     "tuning_record",
@@ -111,6 +114,8 @@ class ComparisonConfig(BaseModel):
     generations: int = Field(TUNING_GENERATIONS, ge=0, description="generations; CMA-ES: evaluations = 1 + pop_size x "
                              "generations (the start included), DE: pop_size x (generations + 1)")
     sigma0: float = Field(0.2, gt=0, le=1, description="CMA-ES: first step, a fraction of each parameter's search range")
+    robust_tuning: bool = Field(True, description="tune every controller on the mean of J on the nominal and the "
+                                "perturbed plant (TUNING_PERTURBATION); False: the nominal plant only")
     tuning_seed: int = Field(0, ge=0, description="seed of the search (the same for every tuned controller)")
     conditions: tuple[str, ...] = tuple(CONDITIONS)
     controllers: tuple[str, ...] = COMPARISON_CONTROLLERS
@@ -175,6 +180,37 @@ def tuning_scenario(cfg: ComparisonConfig) -> Scenario:
     return sc
 
 
+#: The perturbed plant of the robust tuning objective (scenario fields, inputs named as on the UNSW
+#: vehicle) [choice, fixed before any test run of this objective: one plant that differs from the
+#: nominal one in the ways a fixed-gain or model-based controller has to cope with -- an unknown trim
+#: moment, a changed restoring stiffness, changed hydrodynamics, weaker moment actuators -- each of a
+#: sign or size that no test condition (:data:`CONDITIONS`) has: the centre of gravity 4 mm aft (a
+#: 1.2 N m nose-up trim; the test shifts it 8 mm forward) and 5 mm up (BG 20 -> 15 mm, the pitch and
+#: roll restoring stiffness -25 %; no test changes it), added mass and damping -25 % (the tests:
+#: damping alone -50 %, both +50 %), the pitch and yaw moment effectiveness x0.7 (the test: x0.4); the
+#: surge thrust, the current and the sensors nominal (the tests' thrust loss, current and noise are
+#: not in it). Why a perturbed plant at all: tuned on the nominal plant alone, the MPC's weights on the
+#: new plant model moved from the attitude errors to the model's cross-track prediction, which a
+#: changed plant makes wrong (docs/control.md); a tuning that sees one changed plant rewards weights
+#: that do not lean on the model's exactness. Why one: every evaluation then costs two runs.]
+TUNING_PERTURBATION: dict[str, Any] = {
+    "cg_shift": (-0.004, 0.0, -0.005),
+    "hydro_variation_pct": -25.0,
+    "faults": [{"t": 0.0, "input": "M", "gain": 0.7}, {"t": 0.0, "input": "N", "gain": 0.7}],
+}
+
+
+def perturbed_tuning_scenario(cfg: ComparisonConfig) -> Scenario:
+    """The tuning path (same path, seed and duration) on the perturbed plant :data:`TUNING_PERTURBATION`."""
+    from hnfn_auv.sim.scenario import scenario_from_dict
+
+    sc = tuning_scenario(cfg)
+    d = sc.model_dump(mode="python")
+    d.update(TUNING_PERTURBATION)
+    d["name"] = f"{sc.name}[perturbed]"
+    return scenario_from_dict(d, d["name"])
+
+
 #: The angle scales (pitch, yaw; degrees) of the comparison's cost J [choice]: about the errors a
 #: tuned PID leaves on the planned reference (pitch ≈ 0.2°, yaw ≈ 2°), so each angle term is of order
 #: one for the baseline and a given relative improvement in pitch is worth about as much as in yaw.
@@ -183,22 +219,34 @@ def tuning_scenario(cfg: ComparisonConfig) -> Scenario:
 COMPARISON_ANGLE_SCALES_DEG = (0.25, 2.0)
 
 
-def comparison_cost_description() -> str:
+def comparison_cost_description(cfg: ComparisonConfig | None = None) -> str:
     from hnfn_auv.sim.cost import cost_description
 
-    return cost_description(COMPARISON_ANGLE_SCALES_DEG)
+    text = cost_description(COMPARISON_ANGLE_SCALES_DEG)
+    if cfg is not None and cfg.robust_tuning:
+        text = (f"mean of J on the nominal plant and J on the perturbed plant {TUNING_PERTURBATION} "
+                f"(the same tuning path), J = {text}")
+    return text
 
 
 def comparison_objective(cfg: ComparisonConfig) -> Callable[[Any], float]:
-    """``objective(controller) -> J``: the closed-loop cost on the tuning path, nominal plant, with the
-    comparison's angle scales (:data:`COMPARISON_ANGLE_SCALES_DEG`)."""
-    from hnfn_auv.sim.cost import scenario_objective
+    """``objective(controller) -> J``: the closed-loop cost on the tuning path with the comparison's angle
+    scales (:data:`COMPARISON_ANGLE_SCALES_DEG`); with ``cfg.robust_tuning`` (the default) the mean of J
+    on the nominal plant and J on the perturbed plant (:func:`perturbed_tuning_scenario`), else J on
+    the nominal plant. The same objective for every tuned controller."""
+    from hnfn_auv.sim.cost import MeanObjective, ScenarioObjective, scenario_objective
 
-    return scenario_objective(tuning_scenario(cfg), angle_scales_deg=COMPARISON_ANGLE_SCALES_DEG)
+    nominal = scenario_objective(tuning_scenario(cfg), angle_scales_deg=COMPARISON_ANGLE_SCALES_DEG)
+    if not cfg.robust_tuning:
+        return nominal
+    # the perturbation is applied to the nominal vehicle by the runner (build_plant), as for a test condition
+    perturbed = ScenarioObjective(perturbed_tuning_scenario(cfg), nominal.vehicle, COMPARISON_ANGLE_SCALES_DEG)
+    return MeanObjective((nominal, perturbed))
 
 
 def tune_for_comparison(build: Callable[[np.ndarray], Any], x0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                        cfg: ComparisonConfig, progress: Callable[[int, float], None] | None = None, name: str = ""):
+                        cfg: ComparisonConfig, progress: Callable[[int, float], None] | None = None, name: str = "",
+                        map_fn: Callable = map):
     """Tune any controller the comparison's way: ``build(x)`` -> controller, searched over [lower, upper] from ``x0``.
 
     Same cost (J of :mod:`hnfn_auv.sim.cost` with the comparison's angle scales), same search and budget
@@ -209,9 +257,9 @@ def tune_for_comparison(build: Callable[[np.ndarray], Any], x0: np.ndarray, lowe
     from hnfn_auv.control.tuning import tune_controller
 
     res = tune_controller(build, comparison_objective(cfg), x0, lower, upper, cfg.budget(), progress=progress,
-                          description=comparison_cost_description())
+                          description=comparison_cost_description(cfg), map_fn=map_fn)
     res.provenance.update(tuning_scenario=cfg.tuning_scenario, tuning_duration_s=tuning_scenario(cfg).duration,
-                          controller=name)
+                          controller=name, robust_tuning=cfg.robust_tuning)
     return res
 
 
@@ -289,8 +337,9 @@ def _tune_hnfn(cfg: ComparisonConfig, pid_config: Mapping[str, Any]) -> dict[str
         return HNFNAutopilot(loops, output_names=ctx.output_names, wiring=w, name="hnfn_fixed")
 
     loops2, info = stage2_closed_loop(loops1, make, comparison_objective(cfg), cfg.budget(), "gains", gcfg.de,
-                                      description=comparison_cost_description())
-    info["provenance"].update(tuning_scenario=cfg.tuning_scenario, controller="hnfn_fixed (stage 2)")
+                                      description=comparison_cost_description(cfg))
+    info["provenance"].update(tuning_scenario=cfg.tuning_scenario, controller="hnfn_fixed (stage 2)",
+                              robust_tuning=cfg.robust_tuning)
     return {"loops": [lp.to_dict() for lp in loops2], "stage2": info,
             "structures": {lp.name: structure_summary(lp) for lp in loops2}}
 
@@ -309,21 +358,56 @@ def _model_based(kind: str):
         return None
 
 
-def _tune_model_based(cfg: ComparisonConfig, kind: str, identifier_path: str) -> dict[str, Any]:
+class ModelBasedBuilder:
+    """``build(v)``: the model-based controller ``kind`` with the tunable vector ``v`` over the model in
+    ``identifier_path`` (loaded once per process); picklable, so a generation can run on an executor."""
+
+    def __init__(self, kind: str, identifier_path: str, context, base_settings: Mapping[str, Any]):
+        self.kind, self.identifier_path, self.context = kind, str(identifier_path), context
+        self.base_settings = dict(base_settings)
+
+    def __call__(self, v: np.ndarray):
+        settings_cls, _, build = _model_based(self.kind)
+        base = settings_cls.model_validate(self.base_settings)
+        return build(_identifier(self.identifier_path), self.context, base.with_vector(v), name=self.kind)
+
+
+def _tune_model_based(cfg: ComparisonConfig, kind: str, identifier_path: str, map_fn: Callable = map) -> dict[str, Any]:
     mb = _model_based(kind)
     if mb is None:
         raise RuntimeError(f"{kind}: controller type not available in this installation")
-    settings_cls, bounds, build = mb
-    from hnfn_auv.ident.identifier import CoupledIdentifier
-
-    ident = CoupledIdentifier.load(identifier_path)
+    settings_cls, bounds, _ = mb
     sc = tuning_scenario(cfg)
     ctx, _ = _context(sc)
     base = settings_cls()
-    res = tune_for_comparison(lambda v: build(ident, ctx, base.with_vector(v), name=kind), base.tunable_vector(),
-                              bounds[:, 0], bounds[:, 1], cfg, name=kind)
+    res = tune_for_comparison(ModelBasedBuilder(kind, identifier_path, ctx, base.model_dump(mode="python")),
+                              base.tunable_vector(), bounds[:, 0], bounds[:, 1], cfg, name=kind, map_fn=map_fn)
     return {"settings": base.with_vector(res.x).model_dump(mode="json"), **tuning_record(res),
             "provenance": res.provenance}
+
+
+def _tune_on_executor(tasks: Sequence[Mapping[str, Any]], executor) -> list[tuple[int, Any]]:
+    """Every tuning at once, sharing the executor's workers: each model-based controller's search runs in a
+    thread of this process and sends each generation's candidates to the executor (``map_ordered``), the
+    PID and the HNFN (cheap) run as one task. [choice: with the robust objective every evaluation flies two
+    plants, and the MPC's 241 evaluations in one worker would be the whole stage's critical path (about
+    500 s idle, docs/control.md); spread over the workers the tuning costs its total CPU time / workers.
+    Every search is deterministic whatever the order its candidates finish in.]"""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(i: int) -> tuple[int, Any]:
+        t = tasks[i]
+        try:
+            if t["kind"] == "pid+hnfn":
+                (_, r), = executor.map(tune_task, [t])  # one task on one worker (a TaskError if it failed)
+                return i, r
+            cfg = ComparisonConfig(**t["cfg"])
+            return i, {t["kind"]: _tune_model_based(cfg, t["kind"], t["identifier"], map_fn=executor.map_ordered)}
+        except Exception as exc:  # noqa: BLE001 - reported like the executor's TaskError
+            return i, f"comparison: tuning: {type(exc).__name__}: {exc}"
+
+    with ThreadPoolExecutor(max_workers=len(tasks)) as pool:
+        return list(pool.map(one, range(len(tasks))))
 
 
 def tune_task(task: Mapping[str, Any]) -> dict[str, Any]:
@@ -358,7 +442,8 @@ def prepare_controllers(spec_dir: Path, identifier_path: Path, pid_base: Mapping
                                      "control/mpc.py) are not in this installation")
             continue
         tasks.append({"kind": kind, "cfg": cfg.model_dump(mode="json"), "identifier": str(identifier_path)})
-    results = _map(tune_task, tasks, "comparison: tuning", executor)
+    results = _map(tune_task, tasks, "comparison: tuning", executor) if executor is None else \
+        _tune_on_executor(tasks, executor)
     for i, r in results:
         if isinstance(r, dict):
             spec.update(r)

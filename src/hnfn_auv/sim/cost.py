@@ -24,7 +24,7 @@ import numpy as np
 from .runner import RunResult, run_closed_loop
 from .scenario import Scenario, load_scenario
 
-__all__ = ["ANGLE_SCALES_DEG", "COST_DESCRIPTION", "cost_description", "closed_loop_cost", "scenario_objective", "tune_pid_for_scenario"]
+__all__ = ["ANGLE_SCALES_DEG", "COST_DESCRIPTION", "MeanObjective", "cost_description", "closed_loop_cost", "scenario_objective", "tune_pid_for_scenario"]
 
 COST_DESCRIPTION = (
     "J = mean((e_theta/5deg)^2) + mean((e_psi/10deg)^2) + mean((e_along/5m)^2) + mean((e_cross/2m)^2) "
@@ -99,6 +99,29 @@ class ScenarioObjective:
     def __call__(self, controller) -> float:
         res = run_closed_loop(self.scenario, controller, progress=False, vehicle=self.vehicle, metrics=False)
         return closed_loop_cost(res, angle_scales_deg=getattr(self, "angle_scales_deg", ANGLE_SCALES_DEG))
+
+
+class MeanObjective:
+    """The mean of several objectives' costs for one controller (e.g. J on the nominal and on a perturbed
+    plant: the comparison's robust tuning objective); picklable when its parts are.
+
+    The parts fly the same controller one after the other; the runner resets it at the start of each
+    run (a model-based controller back to its model as loaded), so no part inherits another's run
+    state. ``last`` keeps the parts' costs of the latest call.
+    """
+
+    def __init__(self, parts):
+        self.parts = tuple(parts)
+        if not self.parts:
+            raise ValueError("MeanObjective: no objectives")
+        self.last: tuple[float, ...] = ()
+
+    def __call__(self, controller) -> float:
+        vals = []
+        for part in self.parts:
+            vals.append(float(part(controller)))
+        self.last = tuple(vals)
+        return float(np.mean(vals))
 
 
 def tune_pid_for_scenario(
