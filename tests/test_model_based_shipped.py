@@ -20,7 +20,10 @@ from hnfn_auv.sim.runner import run_closed_loop
 from hnfn_auv.vehicle import load_vehicle
 
 #: the model-based controllers' RMSE must be at most these fractions of the shipped PID's
-#: (measured 2026-12-16, 100 s: MPC 0.087° / 1.17°, 2-DOF 0.088° / 1.16°, PID 0.219° / 1.66°)
+#: (measured 2026-12-16, 100 s: MPC 0.087° / 1.17°, 2-DOF 0.088° / 1.16°, PID 0.219° / 1.66°; on the
+#: planned reference with the shipped model regenerated from the six-sub-model identifier's new default
+#: (scripts/regenerate_shipped_model.py, 2026-12-16 evening): MPC 0.042° / 0.047°, 2-DOF 0.039° / 1.09°,
+#: PID 0.280° / 2.28°, where the earlier ARX-structured model gave MPC 0.046° / 0.040°, 2-DOF 0.045° / 1.11°)
 PITCH_BOUND, YAW_BOUND = 0.5, 0.85
 
 

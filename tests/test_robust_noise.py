@@ -144,10 +144,18 @@ def test_sub_regressors_match_a_python_reference():
         ref_raw, ref_lin = [], float(m._SF[j, 8])
         for q in range(n_all):
             kind, idx, lag = (int(v) for v in m._RI[ro + q])
+            ny = m.n_outputs
+            aux_fn = {1: lambda: math.sin(aux[idx]), 2: lambda: math.cos(aux[idx])}
             v = {0: lambda: hu[lag, idx], 1: lambda: hy[lag, idx], 2: lambda: aux[idx], 3: lambda: hy[0, idx] * hy[0, lag],
-                 4: lambda: abs(hy[0, idx]) * hy[0, lag]}[kind]()
+                 4: lambda: abs(hy[0, idx]) * hy[0, lag], 5: lambda: hu[0, idx] * hu[0, lag],
+                 6: lambda: abs(hu[0, idx]) * hu[0, lag], 7: lambda: hy[0, idx] * hu[0, lag],
+                 8: lambda: hy[0, idx] * hy[0, lag // ny] * hy[0, lag % ny],  # the degree-3 products
+                 # the restoring terms: sin a, cos a, sin a cos b (16 + b), cos a cos b (32 + b)
+                 9: lambda: aux_fn[lag]() if lag in aux_fn else
+                 (math.cos(aux[idx]) * math.cos(aux[lag - 32]) if lag >= 32 else math.sin(aux[idx]) * math.cos(aux[lag - 16]))
+                 }[kind]()
             off, sc, co = m._RF[ro + q]
-            if lim > 0 and kind >= 3:
+            if lim > 0 and kind >= 3 and kind != 8:  # the products and restoring terms clipped, the triples not
                 v = min(max(v, off - lim * sc), off + lim * sc)
             ref_raw.append(v)
             ref_lin += co * v
