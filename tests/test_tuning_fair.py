@@ -160,3 +160,24 @@ def test_the_robust_objective_is_the_mean_over_the_two_plants():
     assert by_hand[1] != pytest.approx(by_hand[0], rel=1e-3)  # the perturbation changes the flight
     nominal_only = C.comparison_objective(cfg.model_copy(update={"robust_tuning": False}))
     assert nominal_only(pid) == pytest.approx(by_hand[0], rel=1e-12)
+
+
+def test_tunings_sharing_an_executor_give_the_serial_result(tmp_path):
+    """prepare_controllers on an executor (each model-based search in a thread sending its generations
+    to the executor, the PID and HNFN as one task) tunes exactly what the serial path tunes."""
+    from pathlib import Path
+
+    from hnfn_auv.control.base import read_controller_file
+    from hnfn_auv.sim.executor import Executor
+
+    cfg = C.ComparisonConfig.quick(tuning_duration=8.0, pop_size=2, generations=1)
+    base, _ = read_controller_file("pid-default")
+    serial = C.prepare_controllers(tmp_path, Path(SHIPPED_MODEL), base, cfg, executor=None)
+    (tmp_path / "ex").mkdir()
+    with Executor(workers=1) as ex:
+        shared = C.prepare_controllers(tmp_path / "ex", Path(SHIPPED_MODEL), base, cfg, executor=ex)
+    assert serial["missing"] == shared["missing"] == {}
+    for kind in ("pid", "hnfn_2dof", "hnfn_mpc"):
+        assert shared[kind]["history"] == serial[kind]["history"] and len(shared[kind]["history"]) == cfg.evaluations, kind
+    assert shared["hnfn"]["stage2"]["history"] == serial["hnfn"]["stage2"]["history"]
+    assert shared["pid"]["config"]["pitch"] == serial["pid"]["config"]["pitch"]
