@@ -181,3 +181,37 @@ def test_tunings_sharing_an_executor_give_the_serial_result(tmp_path):
         assert shared[kind]["history"] == serial[kind]["history"] and len(shared[kind]["history"]) == cfg.evaluations, kind
     assert shared["hnfn"]["stage2"]["history"] == serial["hnfn"]["stage2"]["history"]
     assert shared["pid"]["config"]["pitch"] == serial["pid"]["config"]["pitch"]
+
+
+def test_every_tuned_controller_starts_from_its_nominal_tuned_settings(monkeypatch):
+    """warm_start: the PID's, 2-DOF's and MPC's first evaluation is the shipped start
+    (control/data/comparison-start.json); without it the defaults (pid_base, the settings' defaults)."""
+    from hnfn_auv.control.base import read_controller_file
+    from hnfn_auv.control.model_based import TwoDOFSettings
+    from hnfn_auv.control.mpc import MPCSettings
+
+    first: dict[str, object] = {}
+
+    def objective(cfg):
+        def obj(ctrl):
+            first.setdefault(type(ctrl).__name__, ctrl)
+            return 1.0
+        return obj
+
+    monkeypatch.setattr(C, "comparison_objective", objective)
+    base, _ = read_controller_file("pid-default")
+    for warm in (True, False):
+        first.clear()
+        cfg = _tiny().model_copy(update={"warm_start": warm})
+        C._tune_pid(cfg, base)
+        for kind in ("hnfn_2dof", "hnfn_mpc"):
+            C._tune_model_based(cfg, kind, SHIPPED_MODEL)
+        pid, two, mpc = first["PIDAutopilot"], first["HNFN2DOF"], first["HNFNMPC"]
+        start = {k: C.tuning_start(k, cfg.model_copy(update={"warm_start": True})) for k in ("pid", "hnfn_2dof", "hnfn_mpc")}
+        want_pid = start["pid"] if warm else base
+        assert pid.pitch.kp == pytest.approx(want_pid["pitch"]["kp"], rel=1e-9), warm
+        want_two = TwoDOFSettings.model_validate(start["hnfn_2dof"]) if warm else TwoDOFSettings()
+        want_mpc = MPCSettings.model_validate(start["hnfn_mpc"]) if warm else MPCSettings()
+        np.testing.assert_allclose(two.settings.tunable_vector(), want_two.tunable_vector(), rtol=1e-9)
+        np.testing.assert_allclose(mpc.settings.tunable_vector(), want_mpc.tunable_vector(), rtol=1e-9)
+    assert C.tuning_start("pid", _tiny().model_copy(update={"warm_start": False})) is None

@@ -114,6 +114,8 @@ class ComparisonConfig(BaseModel):
     generations: int = Field(TUNING_GENERATIONS, ge=0, description="generations; CMA-ES: evaluations = 1 + pop_size x "
                              "generations (the start included), DE: pop_size x (generations + 1)")
     sigma0: float = Field(0.2, gt=0, le=1, description="CMA-ES: first step, a fraction of each parameter's search range")
+    warm_start: bool = Field(True, description="start every tuned controller's search from its settings tuned on the "
+                             "nominal objective (control/data/comparison-start.json); False: from the defaults")
     robust_tuning: bool = Field(True, description="tune every controller on the mean of J on the nominal and the "
                                 "perturbed plant (TUNING_PERTURBATION); False: the nominal plant only")
     tuning_seed: int = Field(0, ge=0, description="seed of the search (the same for every tuned controller)")
@@ -281,6 +283,29 @@ def tuning_record(res) -> dict[str, Any]:
 COMPARISON_PID_BOUNDS: dict[str, tuple[float, float]] = {"pitch.kp": (0.5, 1000.0), "yaw.kp": (0.5, 1000.0)}
 
 
+#: The starts of the robust tuning [choice, after the first robust run (docs/control.md): from
+#: ``pid-default`` (J 38.7 on the robust objective) the PID's 241 evaluations ended at J 1.16-1.45 over
+#: three search seeds, worse than main's nominal-tuned PID on the same objective (1.29); every tuned
+#: controller (PID, 2-DOF, MPC) therefore starts from its own settings tuned by the same tuner on the
+#: nominal objective (241 evaluations, main a53907b), so the budget refines instead of searching from far
+#: away. The HNFN's stage 2 starts from its stage 1, as before.]
+START_FILE = "comparison-start.json"
+
+
+def tuning_start(kind: str, cfg: ComparisonConfig) -> dict[str, Any] | None:
+    """The settings ``kind`` starts its tuning from (None: its defaults / ``pid_base``)."""
+    if not cfg.warm_start:
+        return None
+    from importlib import resources
+
+    from hnfn_auv.io import read_json
+
+    data = read_json(resources.files("hnfn_auv.control") / "data" / START_FILE)
+    if kind not in data:
+        raise ValueError(f"{START_FILE}: no start for {kind!r}")
+    return dict(data[kind])
+
+
 def _pid_bounds() -> dict[str, tuple[float, float]]:
     from hnfn_auv.control.tuning import BOUNDS
 
@@ -305,6 +330,9 @@ def _tune_pid(cfg: ComparisonConfig, pid_base: Mapping[str, Any]) -> dict[str, A
     sc = tuning_scenario(cfg)
     ctx, _ = _context(sc)
     base = {k: v for k, v in pid_base.items() if k != "provenance"}
+    start = tuning_start("pid", cfg)
+    if start is not None:  # the gains of the start, the rest of the configuration from pid_base
+        base = {**base, **{k: dict(start[k]) for k in ("surge", "pitch", "yaw")}}
     bounds = _pid_bounds()
     lo = np.log10([bounds[n][0] for n in GAIN_NAMES])
     hi = np.log10([bounds[n][1] for n in GAIN_NAMES])
@@ -379,7 +407,8 @@ def _tune_model_based(cfg: ComparisonConfig, kind: str, identifier_path: str, ma
     settings_cls, bounds, _ = mb
     sc = tuning_scenario(cfg)
     ctx, _ = _context(sc)
-    base = settings_cls()
+    start = tuning_start(kind, cfg)
+    base = settings_cls() if start is None else settings_cls.model_validate(start)
     res = tune_for_comparison(ModelBasedBuilder(kind, identifier_path, ctx, base.model_dump(mode="python")),
                               base.tunable_vector(), bounds[:, 0], bounds[:, 1], cfg, name=kind, map_fn=map_fn)
     return {"settings": base.with_vector(res.x).model_dump(mode="json"), **tuning_record(res),
