@@ -22,3 +22,17 @@ def test_hand_overs_named_per_controller_and_condition():
 def test_no_hand_over_and_unsupervised():
     assert "in none of the 2 supervised runs" in hand_over_text([_run("hnfn_mpc", "nominal", 0, 0), _run("hnfn_mpc", "nominal", 1, 0)])
     assert hand_over_text([{"controller": "pid", "condition": "nominal"}]) == ""
+
+
+def test_tuning_text_says_what_the_evaluations_flew():
+    """The report's tuning sentence follows the run's settings: the robust objective's perturbed plant (its
+    numbers from TUNING_PERTURBATION) and the warm start are stated when on, the nominal plant alone when off."""
+    from hnfn_auv.report.comparison import tuning_plant_text
+    from hnfn_auv.sim.comparison import ComparisonConfig
+
+    robust = tuning_plant_text(ComparisonConfig())
+    assert "perturbed plant" in robust and "two closed-loop runs" in robust
+    assert "(-4, 0, -5) mm" in robust and "-25 %" in robust and "M x0.7" in robust and "N x0.7" in robust
+    assert "tuned earlier on the nominal plant" in robust
+    plain = tuning_plant_text(ComparisonConfig(robust_tuning=False, warm_start=False))
+    assert plain == "each evaluation one closed-loop run with the nominal plant"

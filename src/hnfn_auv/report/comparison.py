@@ -239,6 +239,24 @@ def hand_over_text(runs) -> str:
             "Where they happened, the controller's numbers are largely the PID's.")
 
 
+def tuning_plant_text(ccfg) -> str:
+    """What the tuning evaluations flew, from the run's own settings (``robust_tuning``, ``warm_start``)."""
+    from hnfn_auv.sim.comparison import TUNING_PERTURBATION
+
+    if getattr(ccfg, "robust_tuning", False):
+        p = TUNING_PERTURBATION
+        faults = ", ".join(f"{f['input']} x{f['gain']:g}" for f in p.get("faults", []))
+        cg = ", ".join(f"{1000 * c:g}" for c in p.get("cg_shift", ()))
+        text = ("each evaluation the mean of J on the nominal plant and on one perturbed plant that no test "
+                f"condition has (CG shift (x, y, z) = ({cg}) mm, added mass and damping {p.get('hydro_variation_pct', 0):+g} %, "
+                f"moment effectiveness {faults}), two closed-loop runs")
+    else:
+        text = "each evaluation one closed-loop run with the nominal plant"
+    if getattr(ccfg, "warm_start", False):
+        text += "; the PID and the model-based controllers start from their own settings tuned earlier on the nominal plant"
+    return text
+
+
 def comparison_section(comp: Mapping[str, Any], st_dir: Path, cfg, paper_ratios: Mapping[str, float],
                        condition_text: Mapping[str, str], metrics, quick: bool = False) -> Section:
     """The comparison's report section (one call from the report builder)."""
@@ -251,8 +269,9 @@ def comparison_section(comp: Mapping[str, Any], st_dir: Path, cfg, paper_ratios:
         f"{ccfg.seeds} seeds (beyond the paper)",
         paragraphs=[
             f"Every tuned controller was tuned the same way ({budget.get('method') or 'one search'}) with the same cost and "
-            f"{budget.get('evaluations')} closed-loop evaluations on the tuning path '{ccfg.tuning_scenario}' with the nominal "
-            "plant (PID: nine gains; HNFN: stage 1 from the tuned PID's data on that path, then the stage-2 factors; "
+            f"{budget.get('evaluations')} evaluations on the tuning path '{ccfg.tuning_scenario}', "
+            + tuning_plant_text(ccfg) +
+            " (PID: nine gains; HNFN: stage 1 from the tuned PID's data on that path, then the stage-2 factors; "
             "model-based controllers: their tunable weights). Test: the seeded zig-zag "
             f"'{ccfg.base_scenario}' ({ccfg.duration or 'full'} s) on a planned reference whose heading and pitch are rate- "
             "and acceleration-limited at half of what the pumps give; angle errors against that plan (it does not depend "
