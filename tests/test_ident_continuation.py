@@ -97,6 +97,8 @@ def test_compiled_free_run_persistence_and_training_of_a_continued_model(model):
     assert np.max(np.abs(P - model.predict(u, y, None, "free_run"))[c.max_lag + 1:]) > 1e-3
     d = CoupledIdentifier.from_dict(c.to_dict())
     assert d.x_extrap and "x_extrap" not in model.to_dict()
+    # a reader from before the continuation would clip the residual: the file says a newer version
+    assert c.to_dict()["format_version"] == 4 and model.to_dict()["format_version"] < 4
     np.testing.assert_array_equal(d.predict(u, y, None, "free_run"), P)
     with pytest.raises(ValueError, match="x_extrap"):
         S.train_simulation_error(c, [(u, y, np.zeros((u.shape[0], 0)))], 10, 1)

@@ -42,7 +42,9 @@ __all__ = ["SubModelSpec", "CoupledIdentifier", "OnlineIdentifier", "FORMAT_VERS
 # the sub-models' 'premises' (written only by models that have them); version 3 the aux states'
 # 'kinematics' (written only by models that propagate them by the Euler kinematics); version 4
 # 'u_hold' (written only by models whose inputs are held at their training range: a reader that
-# ignored it would extrapolate those inputs linearly, a silently different model)
+# ignored it would extrapolate those inputs linearly, a silently different model); models whose residual
+# is continued beyond its range ('x_extrap') are written as version 4 too, for the same reason (a reader
+# from before the continuation would clip the residual)
 FORMAT_VERSION = 4
 KINEMATICS = (None, "euler")
 _AUX_FUNC = re.compile(r"^(sin|cos)\((\w+)\)(?:cos\((\w+)\))?$")
@@ -943,7 +945,7 @@ class CoupledIdentifier:
         self._unpack()
         return {
             # version 2 only where it is needed (premises), so that older readers keep reading the rest
-            **json_document("CoupledIdentifier", FORMAT_VERSION if self.u_hold else 3 if self.kinematics
+            **json_document("CoupledIdentifier", FORMAT_VERSION if (self.u_hold or self.x_extrap) else 3 if self.kinematics
                             else 2 if any(sm.premises is not None for sm in self.submodels) else 1, {}),
             "input_names": list(self.input_names),
             "output_names": list(self.output_names),
