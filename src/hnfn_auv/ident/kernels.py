@@ -155,26 +155,21 @@ def sub_regressors(SI, SF, RI, RF, j, hy, hu, aux, x, inside, raw):
             v = np.cos(aux[idx]) * np.cos(aux[lag - AUX_COS_COS])
         else:
             v = np.sin(aux[idx]) * np.cos(aux[lag - AUX_SIN_COS])
-        if lim > 0.0 and kind >= KIND_PRODUCT and kind != KIND_TRIPLE:
-            # a product term enters the backbone only within its training range (clipped like
-            # the HNFN's regressors): outside the data a quadratic term is not extrapolated
-            vhi = RF[ro + q, 0] + lim * RF[ro + q, 1]
-            vlo = RF[ro + q, 0] - lim * RF[ro + q, 1]
-            if v > vhi:
-                v = vhi
-            elif v < vlo:
-                v = vlo
         held = False
-        if kind == KIND_INPUT and q < N and lim > 0.0 and SF[j, 11] != 0.0:
-            # u_hold: the input held at the edge of its training range (flat beyond the data)
+        if lim > 0.0 and ((kind >= KIND_PRODUCT and kind != KIND_TRIPLE)
+                          or (kind == KIND_INPUT and q < N and SF[j, 11] != 0.0)):
+            # a product term enters the backbone only within its training range (clipped like
+            # the HNFN's regressors): outside the data a quadratic term is not extrapolated;
+            # u_hold: an input among the HNFN's regressors is held at the edge of its training
+            # range the same way (flat beyond the data, ``held``)
             vhi = RF[ro + q, 0] + lim * RF[ro + q, 1]
             vlo = RF[ro + q, 0] - lim * RF[ro + q, 1]
             if v > vhi:
                 v = vhi
-                held = True
+                held = kind == KIND_INPUT
             elif v < vlo:
                 v = vlo
-                held = True
+                held = kind == KIND_INPUT
         raw[q] = v
         lin += RF[ro + q, 2] * v
         if q >= N:
