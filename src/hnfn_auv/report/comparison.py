@@ -241,15 +241,11 @@ def hand_over_text(runs) -> str:
 
 def tuning_plant_text(ccfg) -> str:
     """What the tuning evaluations flew, from the run's own settings (``robust_tuning``, ``warm_start``)."""
-    from hnfn_auv.sim.comparison import TUNING_PERTURBATION
+    from hnfn_auv.sim.comparison import tuning_perturbation_text
 
     if getattr(ccfg, "robust_tuning", False):
-        p = TUNING_PERTURBATION
-        faults = ", ".join(f"{f['input']} x{f['gain']:g}" for f in p.get("faults", []))
-        cg = ", ".join(f"{1000 * c:g}" for c in p.get("cg_shift", ()))
         text = ("each evaluation the mean of J on the nominal plant and on one perturbed plant that no test "
-                f"condition has (CG shift (x, y, z) = ({cg}) mm, added mass and damping {p.get('hydro_variation_pct', 0):+g} %, "
-                f"moment effectiveness {faults}), two closed-loop runs")
+                f"condition has ({tuning_perturbation_text()}), two closed-loop runs")
     else:
         text = "each evaluation one closed-loop run with the nominal plant"
     if getattr(ccfg, "warm_start", False):

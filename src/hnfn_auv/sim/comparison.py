@@ -46,6 +46,7 @@ __all__ = [
     "condition_scenario",
     "tuning_scenario",
     "perturbed_tuning_scenario",
+    "tuning_perturbation_text",
     "TUNING_PERTURBATION",
     "comparison_objective",
     "tune_for_comparison",
@@ -200,6 +201,15 @@ TUNING_PERTURBATION: dict[str, Any] = {
     "hydro_variation_pct": -25.0,
     "faults": [{"t": 0.0, "input": "M", "gain": 0.7}, {"t": 0.0, "input": "N", "gain": 0.7}],
 }
+
+
+def tuning_perturbation_text() -> str:
+    """:data:`TUNING_PERTURBATION` in words (the report's tuning sentence)."""
+    p = TUNING_PERTURBATION
+    cg = ", ".join(f"{1000 * c:g}" for c in p.get("cg_shift", ()))
+    faults = ", ".join(f"{f['input']} x{f['gain']:g}" for f in p.get("faults", []))
+    return (f"CG shift (x, y, z) = ({cg}) mm, added mass and damping {p.get('hydro_variation_pct', 0):+g} %, "
+            f"moment effectiveness {faults}")
 
 
 def perturbed_tuning_scenario(cfg: ComparisonConfig) -> Scenario:
