@@ -69,6 +69,9 @@ keeps the single hold-out rule of :func:`~hnfn_auv.ident.identifier.select_lags`
 from __future__ import annotations
 
 import copy
+import os
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -300,9 +303,43 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     candidates are searched, so a gain within the folds' scatter is not taken)."""
     from hnfn_auv.hnfn.model import _one_blas_thread
 
-    with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
+    with _one_blas_thread(), _fold_pool(folds) as threads:  # small dense solves on shared cores: one BLAS thread is several times faster
         return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products, aux, lag_of or int, arx_keys,
-                          train, explore)
+                          train, explore, threads)
+
+
+# Worker threads that evaluate the folds of one candidate side by side (None: one per available
+# core, at most one per fold; 1: in this thread). [choice, measured 2026-12-16 (docs/benchmarks.md,
+# "The log identifier on two cores"): the folds are independent and their free runs and trainings are
+# compiled kernels that release the GIL (``kernels.coupled_run``, ``simerror.simulate_windows``) and
+# LAPACK solves; threads share the fold models without pickling. Every fold is computed by the same
+# code on its own objects and the results are collected in fold order, so the chosen model and every
+# score are the same for any worker count (tests/test_crossval_workers.py)]
+CV_WORKERS: int | None = None
+
+
+@contextmanager
+def _fold_pool(k: int):
+    """A thread pool of ``CV_WORKERS`` workers (at most ``k``), or None for one worker."""
+    n = CV_WORKERS if CV_WORKERS is not None else len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    n = max(1, min(int(n), int(k)))
+    if n == 1:
+        yield None
+        return
+    from hnfn_auv.hnfn.model import _BLAS_LIMITED
+
+    limited = getattr(_BLAS_LIMITED, "on", False)
+
+    def inside_blas_limit():  # the caller holds BLAS at one thread (process-wide): the workers must not enter and leave it again
+        _BLAS_LIMITED.on = limited
+
+    with ThreadPoolExecutor(max_workers=n, initializer=inside_blas_limit, thread_name_prefix="cv-fold") as ex:
+        yield ex
+
+
+def _fold_map(threads, fn, k: int) -> list:
+    """``[fn(0), ..., fn(k - 1)]``, on the ``threads`` (a ``_fold_pool``) when there are any (results in fold order)."""
+    return [fn(i) for i in range(k)] if threads is None else list(threads.map(fn, range(k)))
 
 
 PRODUCT_KEY = "products"  # the key (n, PRODUCT_KEY) of the product-backbone family of lag n
@@ -422,7 +459,7 @@ def _product_residual(i: int, n_res: int) -> int:
 
 
 def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=None, aux=None, lag_of=int, arx_keys=None,
-               train=True, explore=False):
+               train=True, explore=False, threads=None):
     from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
@@ -499,28 +536,26 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         """(K, n_out) normalised held-block errors of ``combo`` at lag ``key``; with ``trained``
         also the trained fold models."""
         lg = fitted[key]
-        E, out = np.empty((K, len(sd))), []
-        for i in range(K):
+
+        def fold(i):  # fold i's errors and model (the folds are independent: CV_WORKERS threads run them)
             m = lg.models[i]
             apply(m, lg.options[i], combo)
             if _is_held(trained):  # the fold models of kind trained − HELD, inputs held
                 base = trained - HELD
                 m = _packed_copy(fold_models[(key, combo, base)][i] if base else m, u_hold=True)
-                out.append(m)
             elif _is_continued(trained):  # the fold models of kind trained − CONTINUED, continued
                 base = trained - CONTINUED
                 m = _extrap_copy(fold_models[(key, combo, base)][i] if base else m, True)
-                out.append(m)
             elif trained == ANTECEDENT:  # continues from the candidate's schedule-trained fold model
                 m = copy.deepcopy(fold_models[(key, combo, SCHEDULE)][i])
                 _train_antecedents(m, pieces(m, fl[i]["train"]))
-                out.append(m)
             elif trained:
                 m = copy.deepcopy(m)
                 _train(m, pieces(m, fl[i]["train"]), trained)
-                out.append(m)
-            E[i] = m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd, n_initial=start)
-        return E, out
+            return m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd, n_initial=start), m
+
+        res = _fold_map(threads, fold, K)
+        return np.vstack([e for e, _ in res]), ([m for _, m in res] if trained else [])
 
     def summary(E):
         per_fold = np.array([_pooled(e) for e in E])

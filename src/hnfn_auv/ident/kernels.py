@@ -515,7 +515,7 @@ def coupled_step(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev
     return acted_count
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: the cross-validation runs folds on threads (crossval.CV_WORKERS)
 def coupled_run(SI, SF, RI, RF, cf, sf, wf, aux_src, dt, hy, hm, hu, aux, xprev, base, bmeas, pred, sens,
                 U, Yfb, Ylearn, Afb, adapt, guarded, margin, Yhat, k_start, pairs_only):
     """Run :func:`coupled_step` over a record from sample ``k_start``.

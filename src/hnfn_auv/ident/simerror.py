@@ -108,7 +108,7 @@ def _predict_sub(j, SI, SF, RI, RF, cf, sf, wf, hy, hu, x, want, gW, gx, phi, dp
     return p, acted, nonzero, yn
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: the cross-validation trains folds on threads (crossval.CV_WORKERS)
 def simulate_windows(SI, SF, RI, RF, cf, sf, wf, U, Y, starts, ends, L, poff, npar, P, J):
     """Simulate every window; row r of ``P`` (n_rows, ny) is ŷ(k+1) of step k, windows in order.
 
