@@ -1,5 +1,7 @@
-"""The blocked cross-validation runs the folds of a candidate on threads (``crossval.CV_WORKERS``):
-the worker count changes neither the chosen model nor any score."""
+"""The speed work in the blocked cross-validation changes no result: the folds of a candidate run
+on threads (``crossval.CV_WORKERS``) and the worker count changes neither the chosen model nor any
+score; an input-held form's free run shares its unheld form's run up to its first hold
+(``crossval._free_runs_with_held``) and equals its own whole free run bit for bit."""
 
 from __future__ import annotations
 
@@ -48,3 +50,26 @@ def test_fold_pool_size(monkeypatch):
     with C._fold_pool(3) as ex:
         assert ex._max_workers == 3  # never more threads than folds
         assert C._fold_map(ex, lambda i: i * i, 3) == [0, 1, 4]  # results in fold order
+
+
+def test_free_runs_with_held_equal_whole_runs_bit_for_bit():
+    """The input-held form's free run continued from the unheld one's state at its first hold
+    (``crossval._free_runs_with_held``) is the free run of the held model, bit for bit."""
+    rng = np.random.default_rng(5)
+    u, y = _record(600, rng)
+    m = backbone_identifier(("u",), ("y",), 1.0, 2, hnfn={"max_rules": 3})
+    small = np.abs(u[:, 0]) < 0.7  # trained on the inputs inside ±0.7: the held block leaves that range
+    ut, yt = u[:300][small[:300]], y[:300][small[:300]]
+    m.fit([ut], [yt])
+    opts = m.residual_options(m._records([ut], [yt], None))
+    m.models_[0] = opts[0][1]  # a residual HNFN (the hold acts on its inputs)
+    m._pack()
+    mh = C._packed_copy(m, u_hold=True)
+    recs = m._records([u[300:450], u[450:]], [y[300:450], y[450:]], None)
+    ks = [C._first_hold(mh, U_, *mh._prediction_layout()) for U_, _, _ in recs]
+    assert ks[0] <= 4 < ks[1] < len(recs[1][0])  # a hold inside the measured start (whole runs); a shared part, then a hold
+    P, Ph = C._free_runs_with_held(m, mh, recs, 4)
+    for (U_, Y_, _), p, ph in zip(recs, P, Ph):
+        np.testing.assert_array_equal(p, m.predict(U_, Y_, None, "free_run", n_initial=4))
+        np.testing.assert_array_equal(ph, mh.predict(U_, Y_, None, "free_run", n_initial=4))
+        assert not np.array_equal(p[1:], ph[1:])  # the hold changed the held form's run

@@ -378,7 +378,7 @@ def bp_update(x, y, c, s, W, eps, freq, eta_w, eta_c, eta_s, guarded, margin):
 # --------------------------------------------------------------------------- data sets
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: fits run on threads (ident.crossval.CV_WORKERS)
 def predict_batch(X, c, s, W, eps, freq, out):
     n, N = X.shape
     R = c.shape[0]
@@ -470,7 +470,7 @@ def structure_online(X, y, c, s, W, n_rules, max_rules, threshold, sigma_init, e
     return n_rules
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: fits run on threads (ident.crossval.CV_WORKERS)
 def structure_batch(X, y, c, s, W, n_rules, max_rules, threshold, sigma_init, eps, freq,
                     init_mode, seed, created_idx, created_ent):
     """Entropy structure generation over a whole data set, most novel sample first.
@@ -557,7 +557,7 @@ def bp_epochs(X, y, c, s, W, n_rules, eps, freq, eta_w, eta_c, eta_s, epochs, gu
     return count
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: fits run on threads (ident.crossval.CV_WORKERS)
 def consequent_design(X, c, s, eps, freq, A):
     """A[k, m * R + j] = Fn_j(x_k) phi_m(x_k), so yhat = A @ W.ravel() (W is (M, R))."""
     n, N = X.shape

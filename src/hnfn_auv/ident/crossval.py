@@ -132,6 +132,82 @@ def _packed_copy(m, **attrs):
     return c
 
 
+def _first_hold(m, U, SI, RI, RF) -> int:
+    """The first step at which the input-held model ``m`` (packed layout ``SI, RI, RF``) may hold an
+    input of ``U`` at its range (``kernels.sub_regressors``: an input among the HNFN's regressors
+    beyond the range is held there), or ``len(U)`` if it never does. The inputs are measured, so
+    this is known before the run; a small margin makes the step, if anything, early."""
+    from hnfn_auv.ident.kernels import KIND_INPUT
+
+    SF, n = m._SF, U.shape[0]
+    k_first = n
+    for j in range(SI.shape[0]):
+        lim = SF[j, 7]
+        if not (lim > 0.0 and SF[j, 11] != 0.0):
+            continue
+        ro, N = int(SI[j, 4]), int(SI[j, 7])
+        for q in range(N):
+            kind, idx, lag = (int(v) for v in RI[ro + q])
+            if kind != KIND_INPUT:
+                continue
+            hi, lo = RF[ro + q, 0] + lim * RF[ro + q, 1], RF[ro + q, 0] - lim * RF[ro + q, 1]
+            tol = 1e-9 * (abs(hi) + abs(lo) + 1.0)
+            if lag > 0 and not (lo + tol < 0.0 < hi - tol):  # the input history starts at 0
+                return 0
+            out = np.flatnonzero((U[:, idx] >= hi - tol) | (U[:, idx] <= lo + tol))
+            if out.size:
+                k_first = min(k_first, int(out[0]) + lag)  # U[k] is read at step k + lag
+    return k_first
+
+
+def _free_runs_with_held(m, mh, recs, n_initial):
+    """The free runs of ``m`` and of its input-held form ``mh`` (``_packed_copy(m, u_hold=True)``) on
+    ``recs`` from the common start ``n_initial``, equal bit for bit to ``m.predict(u, y, a,
+    "free_run", n_initial=n_initial)`` and ``mh``'s: the two models compute the same until the first
+    step at which ``mh`` holds an input (:func:`_first_hold`), so that part is run once and ``mh``
+    continues from ``m``'s state there (the kernel's state is the histories and the last prediction;
+    nothing of the run is fed back after the measured start). Where the hold could act inside the
+    measured start, or the two models differ in anything but the hold, each runs whole. [choice:
+    speed, measured 2026-12-16 (docs/benchmarks.md, "The log identifier on two cores"): the held
+    forms' free runs were a quarter of ``hnfn-auv identify``'s time on the speed log, and their first
+    hold comes on average 40 % into a held block]"""
+    from hnfn_auv.ident import kernels as K
+
+    Ps, Phs = [], []
+    lay, lay_h = m._prediction_layout(), mh._prediction_layout()
+    same = (all(np.array_equal(a, b) for a, b in zip(lay, lay_h)) and np.array_equal(m._SF[:, :11], mh._SF[:, :11])
+            and all(np.array_equal(getattr(m, f), getattr(mh, f)) for f in ("_cf", "_sf", "_wf", "_aux_src"))
+            and (m.dt, m.guarded, m.margin, m.pairs_only) == (mh.dt, mh.guarded, mh.margin, mh.pairs_only))
+    for u, y, a in recs:
+        U, Y, A = m._check(u, y, a)
+        ks = _first_hold(mh, U, *lay_h) if same else 0
+        if ks <= max(m.max_lag + 1, int(n_initial or 0)) or ks >= U.shape[0]:  # (no shared part, or no hold at all)
+            P = m.predict(u, y, a, "free_run", n_initial=n_initial)
+            Ps.append(P)
+            Phs.append(P.copy() if same and ks >= U.shape[0] else mh.predict(u, y, a, "free_run", n_initial=n_initial))
+            continue
+        Yfb, Ylearn, Afb = m._masks(Y, A, "free_run", 1, True, 1, n_initial)  # as ``predict``
+        st = m._new_state(*m._initial(Y, A))
+
+        def run(model, layout, st, Yhat, n, k_start):  # as ``CoupledIdentifier._run`` (not adapting), steps k_start .. n − 1
+            SI, RI, RF = layout
+            K.coupled_run(SI, model._SF, RI, RF, model._cf.copy(), model._sf.copy(), model._wf.copy(), model._aux_src, model.dt,
+                          st["hy"], st["hm"], st["hu"], st["aux"], st["xprev"], st["base"], st["bmeas"], st["pred"], st["sens"],
+                          U[:n], Yfb[:n], Ylearn[:n], Afb[:n], False, model.guarded, model.margin, Yhat, k_start, model.pairs_only)
+
+        pre = np.empty((ks, Y.shape[1]))
+        run(m, lay, st, pre, ks, 0)  # steps 0 .. ks − 1, shared (rows 1 .. ks − 1; row ks is the state's prediction)
+        p_ks = st["pred"].copy()
+        st_h = {k: v.copy() for k, v in st.items()}
+        for model, layout, s, into in ((m, lay, st, Ps), (mh, lay_h, st_h, Phs)):
+            P = np.empty_like(Y)
+            run(model, layout, s, P, U.shape[0], ks)  # rows ks + 1 ..
+            P[:ks] = pre
+            P[ks] = p_ks
+            into.append(P)
+    return Ps, Phs
+
+
 def _extrap_copy(m, on: bool):
     """A packed copy of identifier ``m`` with its residual continued beyond the range (``on``) or clipped."""
     return _packed_copy(m, x_extrap=on)
@@ -488,14 +564,14 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     def family(key, make, options_of, errors):
         """The fold models of ``make()`` fitted on every fold's training records and their options
         (``options_of(model, records)``), or None if a fold cannot be fitted (too few samples)."""
-        models, options = [], []
+        def fold(i):  # the folds are independent: CV_WORKERS threads fit them
+            m = make()
+            tr = pieces(m, fl[i]["train"])
+            m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], [a for _, _, a in tr])
+            return m, options_of(m, tr)
+
         try:
-            for f in fl:
-                m = make()
-                tr = pieces(m, f["train"])
-                m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], [a for _, _, a in tr])
-                models.append(m)
-                options.append(options_of(m, tr))
+            models, options = map(list, zip(*_fold_map(threads, fold, K)))
         except errors:
             return None
         lg = _Lag(key, models, options)
@@ -540,6 +616,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         def fold(i):  # fold i's errors and model (the folds are independent: CV_WORKERS threads run them)
             m = lg.models[i]
             apply(m, lg.options[i], combo)
+            if _is_held(trained) and (key, combo, trained - HELD) in early_held:  # run with its unheld form (below)
+                return early_held[(key, combo, trained - HELD)][i] + (None,)
             if _is_held(trained):  # the fold models of kind trained − HELD, inputs held
                 base = trained - HELD
                 m = _packed_copy(fold_models[(key, combo, base)][i] if base else m, u_hold=True)
@@ -552,16 +630,26 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             elif trained:
                 m = copy.deepcopy(m)
                 _train(m, pieces(m, fl[i]["train"]), trained)
-            return m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd, n_initial=start), m
+            recs = held[key][i]
+            if pair_held and not _is_held(trained):  # its input-held form too, from the shared part of the free runs
+                mh = _packed_copy(m, u_hold=True)
+                P, Ph = _free_runs_with_held(m, mh, recs, start)
+                return m.prediction_errors(recs, P, sd, start), m, (mh.prediction_errors(recs, Ph, sd, start), mh)
+            return m.holdout_errors(recs, None, None, SELECTION_MODE, scale=sd, n_initial=start), m, None
 
+        # (the input-held forms, step (f) below, are scored with their unheld forms: ``early_held``)
+        pair_held = CV_HELD and SELECTION_MODE == "free_run" and supports(lg.models[0])
         res = _fold_map(threads, fold, K)
-        return np.vstack([e for e, _ in res]), ([m for _, m in res] if trained else [])
+        if all(r[2] is not None for r in res):
+            early_held[(key, combo, trained)] = [r[2] for r in res]
+        return np.vstack([r[0] for r in res]), ([r[1] for r in res] if trained else [])
 
     def summary(E):
         per_fold = np.array([_pooled(e) for e in E])
         return float(np.mean(per_fold)), per_fold, np.mean(E, axis=0)
 
     pool: dict = {}  # (key, combo, trained) -> E
+    early_held: dict = {}  # (key, combo, trained) -> per fold (E, model) of its input-held form (kind HELD + trained)
     last_trained: dict = {}  # (key, combo, training) -> the trained model of the last fold
     fold_models: dict = {}  # (key, combo, training) -> the trained model of every fold
 

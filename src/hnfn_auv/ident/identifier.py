@@ -364,10 +364,15 @@ class CoupledIdentifier:
         own ``max_lag + 1``) and only the predictions from sample ``n_initial`` on are scored, so
         models of different lags are scored on the same samples from the same information."""
         recs = U if isinstance(U, list) and U and isinstance(U[0], tuple) else self._records(U, Y, A)
+        Ps = [self.predict(u, y, a, mode, n_s, n_initial=n_initial) for u, y, a in recs]
+        return self.prediction_errors(recs, Ps, scale, n_initial)
+
+    def prediction_errors(self, recs, Ps, scale=None, n_initial: int | None = None) -> np.ndarray:
+        """:meth:`holdout_errors` of the predictions ``Ps`` (one per record of ``recs``, e.g. made
+        by :meth:`predict` with that ``n_initial``)."""
         D, Ys = [], []
         k0 = int(n_initial) if n_initial else 0
-        for u, y, a in recs:
-            P = self.predict(u, y, a, mode, n_s, n_initial=n_initial)
+        for (u, y, a), P in zip(recs, Ps):
             D.append(P[k0:] - y[k0:])
             Ys.append(y[k0:])
         Yall = np.vstack(Ys)
