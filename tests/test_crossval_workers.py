@@ -46,6 +46,10 @@ def test_fold_pool_size(monkeypatch):
     monkeypatch.setattr(C, "CV_WORKERS", 1)
     with C._fold_pool(4) as ex:
         assert ex is None  # one worker: the folds run in this thread
+    monkeypatch.setattr(C, "CV_WORKERS", None)
+    monkeypatch.setenv("HNFN_AUV_CV_WORKERS", "1")  # (identify_paper's worker processes)
+    with C._fold_pool(4) as ex:
+        assert ex is None
     monkeypatch.setattr(C, "CV_WORKERS", 8)
     with C._fold_pool(3) as ex:
         assert ex._max_workers == 3  # never more threads than folds

@@ -390,14 +390,17 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
 # compiled kernels that release the GIL (``kernels.coupled_run``, ``simerror.simulate_windows``) and
 # LAPACK solves; threads share the fold models without pickling. Every fold is computed by the same
 # code on its own objects and the results are collected in fold order, so the chosen model and every
-# score are the same for any worker count (tests/test_crossval_workers.py)]
+# score are the same for any worker count (tests/test_crossval_workers.py)]. The environment variable
+# HNFN_AUV_CV_WORKERS, if set, gives the count when CV_WORKERS is None (``identify_paper``'s worker
+# processes set it to 1: they already use every core)
 CV_WORKERS: int | None = None
 
 
 @contextmanager
 def _fold_pool(k: int):
     """A thread pool of ``CV_WORKERS`` workers (at most ``k``), or None for one worker."""
-    n = CV_WORKERS if CV_WORKERS is not None else len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    n = CV_WORKERS if CV_WORKERS is not None else os.environ.get("HNFN_AUV_CV_WORKERS") or (
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
     n = max(1, min(int(n), int(k)))
     if n == 1:
         yield None

@@ -115,7 +115,7 @@ def _fit(iset: str, recs: Mapping[str, AUVRecord], dt: float, hnfn: Mapping, can
 # script needs no ``if __name__ == "__main__"`` guard), else spawned (nothing inherited, one BLAS
 # thread each: the CLI's progress display runs a thread, and forking a threaded process can
 # deadlock). The quick run stays in this process: a worker costs more than its fits]
-FIT_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+FIT_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS", "HNFN_AUV_CV_WORKERS")
 
 
 def _fit_task(task: tuple) -> tuple[CoupledIdentifier, float]:
