@@ -91,6 +91,9 @@ def test_the_comparisons_cost_scales_pitch_and_yaw_to_the_planned_reference():
     obj = C.comparison_objective(cfg).parts[0]  # the nominal plant's part of the robust objective
     assert obj.angle_scales_deg == C.COMPARISON_ANGLE_SCALES_DEG == (0.25, 2.0)
     assert "e_theta/0.25deg" in C.comparison_cost_description() and "e_psi/2deg" in C.comparison_cost_description()
+    robust = C.comparison_cost_description(cfg)  # the perturbation in words, as the report prints it (no raw dict)
+    assert C.tuning_perturbation_text() in robust and "{" not in robust and "e_theta/0.25deg" in robust
+    assert robust.count("J = ") == 1
     res = run_closed_loop(obj.scenario, "pid", progress=False, vehicle=obj.vehicle)
     ep, ey = (np.asarray(res.columns[k], dtype=float) for k in ("pitch_error", "yaw_error"))
     ms = lambda e, s: float(np.mean((e[np.isfinite(e)] / math.radians(s)) ** 2))  # noqa: E731

@@ -565,7 +565,7 @@ def packed_step(IB, PB, SB, u_k, y_meas, a_meas, flags, margin, dt):
     ny = IB[4]
     nu = IB[5]
     Nmax = IB[6]
-    SI = IB[IB[7]:IB[7] + 8 * n_sub].reshape((n_sub, 8))
+    SI = IB[IB[7]:IB[7] + SI_COLUMNS * n_sub].reshape((n_sub, SI_COLUMNS))
     RI = IB[IB[8]:IB[8] + 3 * n_reg].reshape((n_reg, 3))
     aux_src = IB[IB[9]:]
     SF = PB[IB[10]:IB[10] + SF_COLUMNS * n_sub].reshape((n_sub, SF_COLUMNS))

@@ -236,8 +236,8 @@ def comparison_cost_description(cfg: ComparisonConfig | None = None) -> str:
 
     text = cost_description(COMPARISON_ANGLE_SCALES_DEG)
     if cfg is not None and cfg.robust_tuning:
-        text = (f"mean of J on the nominal plant and J on the perturbed plant {TUNING_PERTURBATION} "
-                f"(the same tuning path), J = {text}")
+        text = (f"mean of J on the nominal plant and J on the perturbed plant ({tuning_perturbation_text()}) "
+                f"(the same tuning path), with {text}")
     return text
 
 
