@@ -110,6 +110,71 @@ CV_HELD = True           # offer the input-held forms (False: every input contin
 _TRAINED_LABEL.update({HELD + t: lab + " +inputs held" for t, lab in list(_TRAINED_LABEL.items())})
 
 
+# the refused candidates also compete *shrunk toward the linear model*: per sub-model j the fold
+# model's backbone coefficients blended with the pure backbone's (ARX(n, n) of the candidate's
+# lag, as fitted in the fold: at the reference's lag the reference itself), θ_j = θ_ARX + α_j ·
+# (θ_j − θ_ARX), and its residual HNFN scaled by α_j (consequents and output offset: the residual
+# is linear in them), α_j from ``SHRINK_ALPHAS``; the same fold models (no refit, no training), the
+# model class unchanged (a blended backbone and a scaled residual are parameters of the same
+# family: save/load, the derivatives and the on-line use stay as they are); kind SHRINK · code + t
+# is kind t shrunk, code = Σ_j g_j · len(SHRINK_ALPHAS)^j with g_j the index of α_j (0: α = 1)
+# [choice: shrinkage toward ARX chosen by the CV, the same for every data set: where a candidate
+# hurts a fold its error grows with α², where it helps the gain is linear in α, so a small α can
+# pass every fold and keep part of the gain; a tie keeps the unshrunk candidate]
+SHRINK = 1000
+SHRINK_ALPHAS: tuple = (1.0, 0.75, 0.5, 0.25, 0.0)
+CV_SHRINK = True         # offer the shrunk forms (False: candidates as they are, as before)
+CV_SHRINK_TOP = 3        # refused candidates (CV score below the best admissible one's; the lowest first) that are shrunk [choice: speed budget]
+
+
+def _shrink_code(trained) -> int:
+    """The shrinkage code of a candidate's kind (0: not shrunk)."""
+    return int(trained or 0) // SHRINK
+
+
+def _base_kind(trained) -> int:
+    """A candidate's kind without its shrinkage."""
+    return int(trained or 0) % SHRINK
+
+
+def _shrink_alphas(code: int, n_sub: int) -> np.ndarray:
+    """The per-sub-model blend factors α of shrinkage ``code``."""
+    G = len(SHRINK_ALPHAS)
+    return np.array([SHRINK_ALPHAS[(code // G ** j) % G] for j in range(n_sub)])
+
+
+def _shrink_code_of(g: Sequence[int]) -> int:
+    """The shrinkage code of the per-sub-model grid indices ``g`` (into ``SHRINK_ALPHAS``)."""
+    G = len(SHRINK_ALPHAS)
+    return int(sum(int(v) * G ** j for j, v in enumerate(g)))
+
+
+def _shrunk_copy(m, lin_ref: Sequence[np.ndarray], alphas: Sequence[float]):
+    """A packed copy of identifier ``m`` shrunk toward the linear backbone ``lin_ref`` (per sub-model
+    [intercept, coefficients], the same regressor layout): θ_j = θ_ref + α_j (θ_j − θ_ref), the
+    residual HNFN of sub-model j scaled by α_j. α = 0 is the linear model, α = 1 is ``m``."""
+    c = copy.deepcopy(m)
+    for j, a in enumerate(alphas):
+        a = float(a)
+        if a == 1.0:
+            continue
+        ref = np.asarray(lin_ref[j], dtype=float)
+        c.lin_[j] = ref + a * (np.asarray(c.lin_[j], dtype=float) - ref)
+        h = copy.copy(c.models_[j])  # (its own object: sub-models may share one HNFN)
+        h.weights_ = np.ascontiguousarray(a * np.asarray(h.weights_, dtype=float))
+        h.y_offset_ = a * float(h.y_offset_)
+        c.models_[j] = h
+    c._pack()
+    return c
+
+
+def _kind_label(trained, n_sub: int) -> str:
+    """The label of a candidate's kind (training, continuation, inputs held, shrinkage)."""
+    code = _shrink_code(trained)
+    shrunk = " +shrunk α " + "/".join(f"{a:g}" for a in _shrink_alphas(code, n_sub)) if code else ""
+    return _TRAINED_LABEL[_base_kind(trained)] + shrunk
+
+
 def _is_continued(trained) -> bool:
     """Whether a candidate's training kind is a continued form (kind ``CONTINUED`` + t, or its held form)."""
     return bool(trained) and trained % HELD >= CONTINUED
@@ -117,7 +182,7 @@ def _is_continued(trained) -> bool:
 
 def _is_held(trained) -> bool:
     """Whether a candidate's training kind is an input-held form (kind ``HELD`` + t)."""
-    return bool(trained) and trained >= HELD
+    return bool(trained) and _base_kind(trained) >= HELD
 
 
 def _packed_copy(m, **attrs):
@@ -502,8 +567,19 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         E, out = np.empty((K, len(sd))), []
         for i in range(K):
             m = lg.models[i]
-            apply(m, lg.options[i], combo)
-            if _is_held(trained):  # the fold models of kind trained − HELD, inputs held
+            if _shrink_code(trained):  # the fold models of the base kind, shrunk toward the fold's pure backbone
+                apply(m, lg.options[i], zero)
+                lin_ref = [np.array(v, dtype=float) for v in m.lin_]
+                apply(m, lg.options[i], combo)
+                base = _base_kind(trained)
+                m = _shrunk_copy(fold_models[(key, combo, base)][i] if base else m, lin_ref,
+                                 _shrink_alphas(_shrink_code(trained), len(lin_ref)))
+                out.append(m)
+            else:
+                apply(m, lg.options[i], combo)
+            if _shrink_code(trained):
+                pass
+            elif _is_held(trained):  # the fold models of kind trained − HELD, inputs held
                 base = trained - HELD
                 m = _packed_copy(fold_models[(key, combo, base)][i] if base else m, u_hold=True)
                 out.append(m)
@@ -525,6 +601,43 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     def summary(E):
         per_fold = np.array([_pooled(e) for e in E])
         return float(np.mean(per_fold)), per_fold, np.mean(E, axis=0)
+
+    def shrink_search(pool, summary, add, admissible, zero, n_sub, ref_key):
+        best_ok = min((summary(E)[0] for E in pool.values() if admissible(E)), default=np.inf)
+        # the reference's structure (plain or product family), inputs not held: there α = 0 is the
+        # reference itself (a held form's hold acts on its backbone too, and another lag's α = 0 is another ARX)
+        same = {ref_key, (ref_key, PRODUCT_KEY)}
+        refused = sorted((k for k in pool if k[0] in same and not _is_held(k[2]) and not admissible(pool[k])
+                          and summary(pool[k])[0] < best_ok
+                          and not _shrink_code(k[2]) and (k[1] != zero or _base_kind(k[2]) % CONTINUED)
+                          and supports(fitted[k[0]].models[0])),
+                         key=lambda k: (summary(pool[k])[0], _is_continued(k[2])))
+        taken: list = []
+        for k in refused:  # forms with the same held-block errors (a continuation that never acts) once
+            if len(taken) < CV_SHRINK_TOP and not any(np.array_equal(pool[k], pool[t]) for t in taken):
+                taken.append(k)
+        for key, combo, trained in taken:
+            # the sub-models the candidate changes: those with a residual or product option; every
+            # one where it was trained (the schedule moves every backbone)
+            moved = [j for j in range(n_sub) if combo[j] or _base_kind(trained) % CONTINUED]
+            say(f"lag {key}: {_TRAINED_LABEL[_base_kind(trained)] or 'as fitted'} candidate shrunk toward ARX")
+            # greedy over the sub-models it changes, from α = 0 (the reference), as the residual search:
+            # per sub-model in turn the α of the grid with the lowest admissible CV score, if it improves
+            g = [0] * n_sub
+            zero_a = len(SHRINK_ALPHAS) - 1  # (the grid's last entry is α = 0)
+            for j in moved:
+                g[j] = zero_a
+            cur_sc = summary(pool[(ref_key, zero, False)])[0]
+            for j in moved:
+                best = None
+                for a in range(zero_a):
+                    t = g[:j] + [a] + g[j + 1:]
+                    code = _shrink_code_of(t)
+                    E = add(key, combo, SHRINK * code + (trained or 0)) if code else pool[(key, combo, trained)]
+                    if admissible(E) and summary(E)[0] < cur_sc:
+                        best, cur_sc = a, summary(E)[0]
+                if best is not None:
+                    g[j] = best
 
     pool: dict = {}  # (key, combo, trained) -> E
     last_trained: dict = {}  # (key, combo, training) -> the trained model of the last fold
@@ -638,6 +751,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                                 and np.isfinite(summary(pool[k])[0])]:
         add(key, combo, HELD + (trained or 0))
 
+    # (g) the refused candidates with a CV score below the best admissible one's (the lowest
+    #     CV_SHRINK_TOP), shrunk toward their pure backbone (no refit, no training: the fold models
+    #     above; ``SHRINK``): per sub-model that the candidate changes, α from SHRINK_ALPHAS
+    if CV_SHRINK:
+        shrink_search(pool, summary, add, admissible, zero, n_sub, ref_key)
+
     # 5. choice: the admissible candidate with the lowest CV score
     def n_params(key, combo):
         lg = fitted[key]
@@ -669,7 +788,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     # the lowest CV score (a tie keeps the clipped model and the inputs' linear continuation),
     # continued forms held to the stability guard
-    b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], _is_continued(k[2]), _is_held(k[2]))) if stable(k))
+    b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], _is_continued(k[2]), _is_held(k[2]), _shrink_code(k[2]) != 0))
+             if stable(k))
     ok = [k for k in ok if k not in unstable]
     chosen = b
     ref_k = (ref_key, zero, False)
@@ -684,7 +804,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         lab = fitted[key].models[-1].candidate_labels_
         parts = ",".join(lab[i] if i < len(lab) else str(i) for i in combo)
         name = f"lag {key[0]} products" if _is_product(key) else f"lag {key}"
-        return f"{name} [{parts}]" + _TRAINED_LABEL[trained]
+        return f"{name} [{parts}]" + _kind_label(trained, len(combo))
 
     tried = {label(k): {"cv_score": rows[k][0], "fold_scores": rows[k][1].tolist(), "cv_nrmse": rows[k][2].tolist(),
                         "fold_nrmse": pool[k].tolist(), "admissible": k in ok, "n_params": n_params(k[0], k[1]),
@@ -693,7 +813,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     # 6. the chosen structure: the last fold's model (fit on set 1), or refitted on sets 1 + 2
     key, combo, trained = chosen
     continued, held_inputs = _is_continued(trained), _is_held(trained)
-    trained = trained % HELD
+    alphas = _shrink_alphas(_shrink_code(trained), len(combo)) if _shrink_code(trained) else None
+    trained = _base_kind(trained) % HELD
     lg = fitted[key]
     model = lg.models[-1]
     apply(model, lg.options[-1], combo)
@@ -708,9 +829,13 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         m.fit(Ue, Ye, aux_of(m))
         opts = product_options(m, recs)[0] if _is_product(key) else m.residual_options(recs)
         if all(i < len(o) for i, o in zip(combo, opts)):
+            apply(m, opts, zero)
+            lin_ref = [np.array(v, dtype=float) for v in m.lin_]  # the pure backbone, toward which a shrunk form is blended
             apply(m, opts, combo)
             if trained:
                 _train(m, recs, trained)
+            if alphas is not None:
+                m = _shrunk_copy(m, lin_ref, alphas)
             if continued:  # kept only under the stability guard on the estimation records (else the clipped model)
                 flat, m = m, _extrap_copy(m, True)
                 if not _continuation_kept(m, flat, recs):
@@ -728,8 +853,9 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
         "fold_blocks": [{"train": f["train"], "held": f["held"]} for f in fl],
         "best": label(b), "chosen": label(chosen), "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
-        "residual": {sm.output: (lab[i] if i else "none") + _TRAINED_LABEL[chosen[2]]
+        "residual": {sm.output: (lab[i] if i else "none") + _TRAINED_LABEL[_base_kind(chosen[2])]
                      for sm, i in zip(model.submodels, combo)},
+        **({"shrink": dict(zip(model.output_names, map(float, alphas)))} if alphas is not None else {}),
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),
         "cv_nrmse_arx": dict(zip(model.output_names, ref.tolist())),
         **({"continuation": "rejected by the stability guard at the final refit: the residual is clipped"} if refit_flat else {}),
