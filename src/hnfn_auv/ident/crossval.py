@@ -56,7 +56,15 @@ cross-validation"):
   within 1 %) admits the candidates that win on average despite one fold, and lost the KVLCC2
   zig-zag's r by 20 % (11 % with the standard error) on validation through the v it improved;
   docs/benchmarks.md, "Identification: a paired per-output admissibility, measured and not kept"]
-* **Choice**: the admissible candidate with the lowest CV score.
+* **Shrunk toward ARX** (``SHRINK``, ``CV_SHRINK``). The refused candidates of the reference's
+  structure (its lag, plain or product family; inputs not held) whose CV score is below the best
+  admissible one's — the ``CV_SHRINK_TOP`` lowest, forms with equal held-block errors once — also
+  compete blended with the pure backbone, per sub-model θ = θ_ARX + α (θ − θ_ARX) and the residual
+  HNFN scaled by α (the same fold models: no refit, no training), α from ``SHRINK_ALPHAS`` chosen
+  greedily sub-model by sub-model from α = 0 (the reference) under the same admissibility and
+  score. α = 0 is the reference, α = 1 the candidate; the model class is unchanged.
+* **Choice**: the admissible candidate with the lowest CV score (a tie keeps the clipped model,
+  the inputs' linear continuation and the unshrunk candidate).
 * **Final fit** (``CV_REFIT``): the chosen structure refitted on the whole estimation record
   of every experiment (sets 1 + 2, contiguous, each record on its own), with its simulation-
   error training if it was chosen trained; ``identify_log`` fits the ARX baseline on the same
