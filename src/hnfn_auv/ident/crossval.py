@@ -58,7 +58,7 @@ cross-validation"):
   docs/benchmarks.md, "Identification: a paired per-output admissibility, measured and not kept"]
 * **Shrunk toward ARX** (``SHRINK``, ``CV_SHRINK``). The refused candidates of the reference's
   structure (its lag, plain or product family; inputs not held) whose CV score is below the best
-  admissible one's — the ``CV_SHRINK_TOP`` lowest, forms with equal held-block errors once — also
+  admissible one's — the lowest first, within ``CV_SHRINK_BUDGET``, forms with equal held-block errors once — also
   compete blended with the pure backbone, per sub-model θ = θ_ARX + α (θ − θ_ARX) and the residual
   HNFN scaled by α (the same fold models: no refit, no training), α from ``SHRINK_ALPHAS`` chosen
   greedily sub-model by sub-model from α = 0 (the reference) under the same admissibility and
@@ -132,7 +132,12 @@ _TRAINED_LABEL.update({HELD + t: lab + " +inputs held" for t, lab in list(_TRAIN
 SHRINK = 1000
 SHRINK_ALPHAS: tuple = (1.0, 0.75, 0.5, 0.25, 0.0)
 CV_SHRINK = True         # offer the shrunk forms (False: candidates as they are, as before)
-CV_SHRINK_TOP = 3        # refused candidates (CV score below the best admissible one's; the lowest first) that are shrunk [choice: speed budget]
+# the refused candidates (CV score below the best admissible one's) are shrunk, the lowest CV score
+# first, within this compute budget: held-block rows × sub-models of the shrunk forms' free runs,
+# a candidate's greedy search counted at its most (4 forms per sub-model it changes) [choice: a
+# compute budget, the same for every data set, as CV_TRAIN_BUDGET: a record of a few hundred
+# samples shrinks every refused candidate, the 10 000-sample three-output speed log about two]
+CV_SHRINK_BUDGET = 600_000
 
 
 def _shrink_code(trained) -> int:
@@ -621,13 +626,19 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                           and supports(fitted[k[0]].models[0])),
                          key=lambda k: (summary(pool[k])[0], _is_continued(k[2])))
         taken: list = []
-        for k in refused:  # forms with the same held-block errors (a continuation that never acts) once
-            if len(taken) < CV_SHRINK_TOP and not any(np.array_equal(pool[k], pool[t]) for t in taken):
-                taken.append(k)
-        for key, combo, trained in taken:
+        form_rows = sum(b - a for f in fl for _, a, b in f["held"]) * n_sub  # one form's free runs
+        spent = 0
+        for key, combo, trained in refused:
+            if any(np.array_equal(pool[(key, combo, trained)], pool[t]) for t in taken):
+                continue  # forms with the same held-block errors (a continuation that never acts) once
             # the sub-models the candidate changes: those with a residual or product option; every
             # one where it was trained (the schedule moves every backbone)
             moved = [j for j in range(n_sub) if combo[j] or _base_kind(trained) % CONTINUED]
+            cost = form_rows * (len(SHRINK_ALPHAS) - 1) * len(moved)
+            if spent and spent + cost > CV_SHRINK_BUDGET:
+                break
+            spent += cost
+            taken.append((key, combo, trained))
             say(f"lag {key}: {_TRAINED_LABEL[_base_kind(trained)] or 'as fitted'} candidate shrunk toward ARX")
             # greedy over the sub-models it changes, from α = 0 (the reference), as the residual search:
             # per sub-model in turn the α of the grid with the lowest admissible CV score, if it improves
@@ -759,8 +770,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                                 and np.isfinite(summary(pool[k])[0])]:
         add(key, combo, HELD + (trained or 0))
 
-    # (g) the refused candidates with a CV score below the best admissible one's (the lowest
-    #     CV_SHRINK_TOP), shrunk toward their pure backbone (no refit, no training: the fold models
+    # (g) the refused candidates with a CV score below the best admissible one's (the lowest first,
+    #     within CV_SHRINK_BUDGET), shrunk toward their pure backbone (no refit, no training: the fold models
     #     above; ``SHRINK``): per sub-model that the candidate changes, α from SHRINK_ALPHAS
     if CV_SHRINK:
         shrink_search(pool, summary, add, admissible, zero, n_sub, ref_key)
