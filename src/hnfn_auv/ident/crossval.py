@@ -62,7 +62,7 @@ cross-validation"):
   compete blended with the pure backbone, per sub-model θ = θ_ARX + α (θ − θ_ARX) and the residual
   HNFN scaled by α (the same fold models: no refit, no training), α from ``SHRINK_ALPHAS`` chosen
   greedily sub-model by sub-model from α = 0 (the reference) under the same admissibility and
-  score. α = 0 is the reference, α = 1 the candidate; the model class is unchanged.
+  score; a trained candidate by one α for every sub-model (``CV_SHRINK_JOINT``). α = 0 is the reference, α = 1 the candidate; the model class is unchanged.
 * **Choice**: the admissible candidate with the lowest CV score (a tie keeps the clipped model,
   the inputs' linear continuation and the unshrunk candidate).
 * **Final fit** (``CV_REFIT``): the chosen structure refitted on the whole estimation record
@@ -132,6 +132,11 @@ _TRAINED_LABEL.update({HELD + t: lab + " +inputs held" for t, lab in list(_TRAIN
 SHRINK = 1000
 SHRINK_ALPHAS: tuple = (1.0, 0.75, 0.5, 0.25, 0.0)
 CV_SHRINK = True         # offer the shrunk forms (False: candidates as they are, as before)
+# a trained candidate is shrunk by one α for every sub-model (False: per sub-model, greedy, as an
+# as-fitted one) [choice: the schedule trains the sub-models together; measured 2026-12-16 after a
+# validation run (not blind): per sub-model, the blind HSVA → MARIN check chose a trained u beside
+# untrained v and r, 1.45 × ARX on u of the MARIN zig-zag; docs/benchmarks.md, "Shrunk toward ARX"]
+CV_SHRINK_JOINT = True
 # the refused candidates (CV score below the best admissible one's) are shrunk, the lowest CV score
 # first, within this compute budget: held-block rows × sub-models of the shrunk forms' free runs,
 # a candidate's greedy search counted at its most (4 forms per sub-model it changes) [choice: a
@@ -640,6 +645,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
             spent += cost
             taken.append((key, combo, trained))
             say(f"lag {key}: {_TRAINED_LABEL[_base_kind(trained)] or 'as fitted'} candidate shrunk toward ARX")
+            if CV_SHRINK_JOINT and _base_kind(trained) % CONTINUED:
+                # a trained candidate: one α for every sub-model (they were trained together: a
+                # per-sub-model α would pair trained sub-models with untrained ones)
+                for a in range(1, len(SHRINK_ALPHAS) - 1):
+                    add(key, combo, SHRINK * _shrink_code_of([a] * n_sub) + trained)
+                continue
             # greedy over the sub-models it changes, from α = 0 (the reference), as the residual search:
             # per sub-model in turn the α of the grid with the lowest admissible CV score, if it improves
             g = [0] * n_sub
