@@ -14,15 +14,9 @@ from hnfn_auv.ident.crossval import select_cv
 from hnfn_auv.ident.frols import product_pool
 from hnfn_auv.ident.from_logs import backbone_identifier
 from hnfn_auv.ident.identifier import SELECTION_TOLERANCE, CoupledIdentifier
-
-
-def _system(n, rng):
-    """y(k+1) = 0.6 y(k) + tanh(2 u(k)) + 0.3 u(k)²: a nonlinearity the backbone cannot fit."""
-    u = np.repeat(rng.uniform(-1.0, 1.0, n // 5 + 1), 5)[:n]
-    y = np.zeros(n)
-    for k in range(n - 1):
-        y[k + 1] = 0.6 * y[k] + np.tanh(2.0 * u[k]) + 0.3 * u[k] ** 2
-    return u[:, None], y[:, None]
+from test_ident_admissibility import _no_residual
+from test_ident_admissibility import _system as _two_outputs  # a with |a|a, b linear: products win on average, lose b in a fold
+from test_ident_continuation import _system  # y(k+1) = 0.6 y + tanh(2u) + 0.3u²
 
 
 @pytest.fixture(scope="module")
@@ -93,22 +87,6 @@ def test_shrink_codes_round_trip():
         assert C._shrink_code(kind) == code and C._base_kind(kind) == C.HELD + C.CONTINUED + C.SCHEDULE
         assert C._is_continued(kind) and C._is_held(kind) == bool(True)
     assert not C._is_held(C.SHRINK * 7 + C.SCHEDULE) and not C._is_continued(C.SHRINK * 7)
-
-
-def _two_outputs(n, seed, noise):
-    """Two outputs: a with a |a|a term, b linear in a and d (its error follows a's model)."""
-    rng = np.random.default_rng(seed)
-    U = np.repeat(rng.uniform(-1, 1, n // 15 + 1), 15)[:n, None]
-    Y = np.zeros((n, 2))
-    for k in range(n - 1):
-        Y[k + 1, 0] = 0.8 * Y[k, 0] + 0.3 * U[k, 0] - 0.4 * Y[k, 0] * abs(Y[k, 0])
-        Y[k + 1, 1] = 0.6 * Y[k, 1] + 0.2 * Y[k, 0] + 0.1 * U[k, 0]
-    return U, Y + noise * rng.standard_normal(Y.shape)
-
-
-def _no_residual(m):
-    m.hnfn_candidates = []  # the product backbones alone: keeps the test fast
-    return m
 
 
 def test_select_cv_offers_the_refused_candidates_shrunk():
