@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from hnfn_auv.hnfn import HNFNRegressor
-from hnfn_auv.ident.from_logs import LOG_RESIDUAL_CANDIDATES
+from hnfn_auv.ident.identifier import RESIDUAL_CANDIDATES
 from hnfn_auv.ident.identifier import fit_candidates
 
 
@@ -46,7 +46,7 @@ def test_ridge_path_only_for_least_squares_fits():
 def test_fit_candidates_equals_fits_one_by_one():
     X, y = _data(500, 6, seed=1)
     kw = {"max_rules": 5, "epochs": 30, "de": {"pop_size": 10}, "random_state": 0}
-    cands = list(LOG_RESIDUAL_CANDIDATES) + [{"entropy_threshold": 0.1, "sigma_init": 0.4, "epochs": 1, "ridge": 1e-2}]
+    cands = list(RESIDUAL_CANDIDATES) + [{"entropy_threshold": 0.1, "sigma_init": 0.4, "epochs": 1, "ridge": 1e-2}]
     got = fit_candidates(kw, cands, X, y)
     for m, c in zip(got, cands):
         _same(m, HNFNRegressor(**{**kw, **c, "de": None}).fit(X, y))

@@ -85,8 +85,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, fit_candidates, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
-                                       SELECTION_TOLERANCE, _pooled, _ridge_solve)
+from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
+                                       SELECTION_TOLERANCE, _pooled, _ridge_solve, fit_candidates)
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
            "admissible_errors", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
