@@ -269,14 +269,24 @@ def scaled_ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float, scale: np.nda
     return ridge_solve(A / scale, b, ridge) / scale
 
 
+def _ridge_row_scale(A: np.ndarray) -> float:
+    """The relative ridge's unit: the mean squared row norm of ``A`` (at least 1)."""
+    return max(1.0, float(np.mean(np.einsum("ij,ij->i", A, A)))) if A.shape[0] else 1.0
+
+
+def _ridge_primal(G: np.ndarray, Atb: np.ndarray, lam: float) -> np.ndarray:
+    """The primal ridge solve (AᵀA + λI) w = Aᵀb from ``G`` = AᵀA (changed in place) and ``Atb`` = Aᵀb;
+    raises ``np.linalg.LinAlgError`` where G + λI is singular."""
+    G[np.diag_indices_from(G)] += lam
+    return np.linalg.solve(G, Atb)
+
+
 def _ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float) -> np.ndarray:
     n, p = A.shape
-    lam = ridge * max(1.0, float(np.mean(np.einsum("ij,ij->i", A, A))) if n else 1.0)
+    lam = ridge * _ridge_row_scale(A)
     if p <= n:
-        G = A.T @ A
-        G[np.diag_indices_from(G)] += lam
         try:
-            return np.linalg.solve(G, A.T @ b)
+            return _ridge_primal(A.T @ A, A.T @ b, lam)
         except np.linalg.LinAlgError:
             return np.linalg.lstsq(A, b, rcond=None)[0]
     G = A @ A.T
@@ -664,14 +674,11 @@ class HNFNRegressor:
         if basis_ridge_scale(Xn.shape[1], self.weights_.shape[1], float(self.nonlinear_ridge_factor)) is not None or p > n:
             return [fresh(r) for r in ridges]
         out = []
-        with _one_blas_thread():  # the arithmetic of _ridge_solve's primal form, the Gram matrix once
-            row = max(1.0, float(np.mean(np.einsum("ij,ij->i", A, A))) if n else 1.0)
-            G0 = A.T @ A
+        with _one_blas_thread():  # _ridge_solve's primal form, the Gram matrix and Aᵀy once
+            row, G0, Atb = _ridge_row_scale(A), A.T @ A, A.T @ yn
             for r in ridges:
-                G = G0.copy()
-                G[np.diag_indices_from(G)] += float(r) * row
                 try:
-                    w = np.linalg.solve(G, A.T @ yn)
+                    w = _ridge_primal(G0.copy(), Atb, float(r) * row)
                 except np.linalg.LinAlgError:
                     w = None
                 if w is None or not np.all(np.isfinite(w)):
