@@ -254,8 +254,6 @@ def _free_runs_with_held(m, mh, recs, n_initial):
     speed, measured 2026-12-16 (docs/benchmarks.md, "The log identifier on two cores"): the held
     forms' free runs were a quarter of ``hnfn-auv identify``'s time on the speed log, and their first
     hold comes on average 40 % into a held block]"""
-    from hnfn_auv.ident import kernels as K
-
     Ps, Phs = [], []
     lay, lay_h = m._prediction_layout(), mh._prediction_layout()
     same = (all(np.array_equal(a, b) for a, b in zip(lay, lay_h)) and np.array_equal(m._SF[:, :11], mh._SF[:, :11])
@@ -271,20 +269,14 @@ def _free_runs_with_held(m, mh, recs, n_initial):
             continue
         Yfb, Ylearn, Afb = m._masks(Y, A, "free_run", 1, True, 1, n_initial)  # as ``predict``
         st = m._new_state(*m._initial(Y, A))
-
-        def run(model, layout, st, Yhat, n, k_start):  # as ``CoupledIdentifier._run`` (not adapting), steps k_start .. n − 1
-            SI, RI, RF = layout
-            K.coupled_run(SI, model._SF, RI, RF, model._cf.copy(), model._sf.copy(), model._wf.copy(), model._aux_src, model.dt,
-                          st["hy"], st["hm"], st["hu"], st["aux"], st["xprev"], st["base"], st["bmeas"], st["pred"], st["sens"],
-                          U[:n], Yfb[:n], Ylearn[:n], Afb[:n], False, model.guarded, model.margin, Yhat, k_start, model.pairs_only)
-
         pre = np.empty((ks, Y.shape[1]))
-        run(m, lay, st, pre, ks, 0)  # steps 0 .. ks − 1, shared (rows 1 .. ks − 1; row ks is the state's prediction)
+        # steps 0 .. ks − 1, shared (rows 1 .. ks − 1; row ks is the state's prediction)
+        m._kernel_run(st, U[:ks], Yfb[:ks], Ylearn[:ks], Afb[:ks], pre, layout=lay)
         p_ks = st["pred"].copy()
         st_h = {k: v.copy() for k, v in st.items()}
         for model, layout, s, into in ((m, lay, st, Ps), (mh, lay_h, st_h, Phs)):
             P = np.empty_like(Y)
-            run(model, layout, s, P, U.shape[0], ks)  # rows ks + 1 ..
+            model._kernel_run(s, U, Yfb, Ylearn, Afb, P, k_start=ks, layout=layout)  # rows ks + 1 ..
             P[:ks] = pre
             P[ks] = p_ks
             into.append(P)

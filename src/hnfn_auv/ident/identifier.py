@@ -874,15 +874,22 @@ class CoupledIdentifier:
         Yfb, Ylearn, Afb = self._masks(Y, A, mode, n_s, learn_from_all, n_s_aux, n_initial)
         y0, a0 = self._initial(Y, A)
         st = self._new_state(y0, a0)
-        cf, sf, wf = (self._cf, self._sf, self._wf) if inplace else (self._cf.copy(), self._sf.copy(), self._wf.copy())
         Yhat = np.empty_like(Y)
-        SI, RI, RF = self._prediction_layout()
-        count = K.coupled_run(SI, self._SF, RI, RF, cf, sf, wf, self._aux_src, self.dt,
-                              st["hy"], st["hm"], st["hu"], st["aux"], st["xprev"], st["base"], st["bmeas"], st["pred"], st["sens"],
-                              U, Yfb, Ylearn, Afb, bool(adapt), self.guarded, self.margin, Yhat, 0, self.pairs_only)
+        count = self._kernel_run(st, U, Yfb, Ylearn, Afb, Yhat, adapt=adapt, inplace=inplace)
         if inplace:
             self.guard_count_ += int(count)
         return Yhat, count
+
+    def _kernel_run(self, st: dict, U, Yfb, Ylearn, Afb, Yhat, adapt: bool = False, inplace: bool = False, k_start: int = 0,
+                    layout: tuple | None = None) -> int:
+        """``kernels.coupled_run`` of this model from state ``st`` (``_new_state``, advanced in place)
+        over steps ``k_start`` .. len(U) − 1 into ``Yhat``, on its prediction layout (or ``layout``,
+        the same); its parameters changed in place only with ``inplace``. Returns the guard count."""
+        SI, RI, RF = layout if layout is not None else self._prediction_layout()
+        cf, sf, wf = (self._cf, self._sf, self._wf) if inplace else (self._cf.copy(), self._sf.copy(), self._wf.copy())
+        return K.coupled_run(SI, self._SF, RI, RF, cf, sf, wf, self._aux_src, self.dt,
+                             st["hy"], st["hm"], st["hu"], st["aux"], st["xprev"], st["base"], st["bmeas"], st["pred"], st["sens"],
+                             U, Yfb, Ylearn, Afb, bool(adapt), self.guarded, self.margin, Yhat, int(k_start), self.pairs_only)
 
     def _prediction_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(SI, RI, RF)`` for a prediction run (``_run``): the packed layout without the
