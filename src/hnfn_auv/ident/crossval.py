@@ -685,6 +685,12 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                 m.models_[j] = o
         m._pack()
 
+    def pure_backbone(m, opts):
+        """The pure backbone's coefficients of ``m`` with options ``opts`` (per sub-model, copies;
+        ``m`` is left with the zero combination applied)."""
+        apply(m, opts, zero)
+        return [np.array(v, dtype=float) for v in m.lin_]
+
     def evaluate(key, combo, trained=False):
         """(K, n_out) normalised held-block errors of ``combo`` at lag ``key``; with ``trained``
         also the trained fold models."""
@@ -692,19 +698,14 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
         def fold(i):  # fold i's errors and model (the folds are independent: CV_WORKERS threads run them)
             m = lg.models[i]
+            lin_ref = pure_backbone(m, lg.options[i]) if _shrink_code(trained) else None
+            apply(m, lg.options[i], combo)
+            if _is_held(trained) and (key, combo, trained - HELD) in early_held:  # run with its unheld form (below)
+                return early_held[(key, combo, trained - HELD)][i] + (None,)
             if _shrink_code(trained):  # the fold models of the base kind, shrunk toward the fold's pure backbone
-                apply(m, lg.options[i], zero)
-                lin_ref = [np.array(v, dtype=float) for v in m.lin_]
-                apply(m, lg.options[i], combo)
                 base = _base_kind(trained)
                 m = _shrunk_copy(fold_models[(key, combo, base)][i] if base else m, lin_ref,
                                  _shrink_alphas(_shrink_code(trained), len(lin_ref)))
-            else:
-                apply(m, lg.options[i], combo)
-            if _is_held(trained) and (key, combo, trained - HELD) in early_held:  # run with its unheld form (below)
-                return early_held[(key, combo, trained - HELD)][i] + (None,)
-            if _shrink_code(trained):
-                pass
             elif _is_held(trained):  # the fold models of kind trained − HELD, inputs held
                 base = trained - HELD
                 m = _packed_copy(fold_models[(key, combo, base)][i] if base else m, u_hold=True)
@@ -975,8 +976,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         m.fit(Ue, Ye, aux_of(m))
         opts = product_options(m, recs)[0] if _is_product(key) else m.residual_options(recs)
         if all(i < len(o) for i, o in zip(combo, opts)):
-            apply(m, opts, zero)
-            lin_ref = [np.array(v, dtype=float) for v in m.lin_]  # the pure backbone, toward which a shrunk form is blended
+            lin_ref = pure_backbone(m, opts) if alphas is not None else None  # toward which a shrunk form is blended
             apply(m, opts, combo)
             if trained:
                 _train(m, recs, trained)
