@@ -119,6 +119,7 @@ def test_continued_forms_compete_in_the_cv_and_never_change_the_others(monkeypat
         monkeypatch.setattr(C, "CV_CONTINUED", offer)
         monkeypatch.setattr(C, "CV_HELD", False)  # the input-held forms: tests/test_ident_input_hold.py
         monkeypatch.setattr(C, "CV_ANT_TOP", 0)
+        monkeypatch.setattr(C, "CV_ANT_PER_LAG", 0)
         monkeypatch.setattr(C, "CV_TRAIN_BUDGET", 1)  # the best pure backbone trained only: the test's time
 
         def make(n):

@@ -78,6 +78,7 @@ def _select(monkeypatch, f, seed, offer=True):
     monkeypatch.setattr(C, "CV_HELD", offer)
     monkeypatch.setattr(C, "CV_CONTINUED", False)
     monkeypatch.setattr(C, "CV_ANT_TOP", 0)
+    monkeypatch.setattr(C, "CV_ANT_PER_LAG", 0)
     monkeypatch.setattr(C, "CV_TRAIN_BUDGET", 1)  # the best pure backbone trained only: the test's time
     rng = np.random.default_rng(seed)
     # the first block's input reaches ±2.5, the rest ±1: the held block of the first fold leaves its

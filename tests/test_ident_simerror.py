@@ -281,6 +281,7 @@ def test_antecedent_variant_competes_in_the_cv_and_is_never_worse_than_without(m
 
     def run(top):
         monkeypatch.setattr(C, "CV_ANT_TOP", top)
+        monkeypatch.setattr(C, "CV_ANT_PER_LAG", min(top, C.CV_ANT_PER_LAG))  # run(0): no antecedent stages at all
         def make(n):
             m = backbone_identifier(("u",), ("y",), 1.0, n, hnfn={"max_rules": 3})
             m.hnfn_candidates = list(m.hnfn_candidates)[:2]  # a smaller search: the test's time

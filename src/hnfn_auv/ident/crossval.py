@@ -87,6 +87,11 @@ SHORT, SCHEDULE = 1, 2   # the two trainings in the selection: short (CV_WINDOWS
 # the whole schedule followed by the antecedent stages (simerror.ANTECEDENT_STAGES: centres and widths trained too)
 ANTECEDENT = 3
 CV_ANT_TOP = 2           # candidates with a residual that also compete after the antecedent stages (the best by CV score after the schedule, admissible first) [choice: speed budget]
+# and beside them the best such candidate of every lag [choice: the antecedent stages move a
+# residual's CV score more than anything before them (N–P 2, estimation data: lag 2's best 0.204 →
+# 0.099), so the two best *before* them decide which lag can be chosen; measured 2026-12-16 on N–P 2
+# with the local structure, the two best were both of lag 3 and lag 2 was never given the stages]
+CV_ANT_PER_LAG = 1
 _TRAINED_LABEL = {0: "", SHORT: " +short simulation-error", SCHEDULE: " +simulation-error",
                   ANTECEDENT: " +simulation-error +antecedents"}
 # every candidate with a residual also competes *continued* beyond its training range: the same
@@ -137,6 +142,13 @@ def _extrap_copy(m, on: bool):
 # [choice: a compute budget, the same for every data set; a one-output record of a few thousand
 # samples trains every candidate, the 10 000-sample three-output speed log only a few]
 CV_TRAIN_BUDGET = 150_000
+# the choice among lags: the 1-SE rule of the ARX orders (module docstring, "Choice") [choice,
+# 2026-12-16 (branch i9np4b): a lag is a nested order for the HNFN candidates as for ARX, and a
+# higher lag whose best candidate wins by less than the folds' scatter is a gain the folds do not
+# show; on N–P 2 (estimation data only) lag 3's best beat lag 2's by 0.0038 in CV with a paired
+# standard error of 0.022 (lag 3 better in two folds, worse in two); the explore path of the
+# six-sub-model identifier keeps its own 1-SE test against ARX]
+CV_LAG_ONE_SE = True
 CV_REFIT = True          # the model returned: the chosen structure refitted on the whole estimation record (sets 1 + 2) [choice: measured 2026-12-16, docs/benchmarks.md]
 CV_MIN_PIECE = 20        # a training piece or held block shorter than this (samples) is not used
 
@@ -594,10 +606,20 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         # the others by feed in turn (pure backbones, one-step, SSPM-fed, free-run fits), each
         # feed's by CV score as fitted: the as-fitted score does not rank across feeds (a fit on
         # the free-run regressors scores worst as fitted and among the best once trained)
+        # [choice, 2026-12-16 (branch i9np4b): nor across lags — the queues are per lag and feed, and
+        # round i takes the i-th of every queue, feed by feed, within a feed the lags by the as-fitted
+        # score of that i-th candidate: on N–P 2 with the local residual structure the as-fitted ranking
+        # gave lag 3 every trained slot but the pure backbone's, and lag 2's best candidate (0.204 →
+        # 0.099 once trained) was never trained; a lag is a nested order, each must get its share]
         nf = len(RESIDUAL_FEEDS)
         group = lambda k: next(((i - 1) % nf + 1 for i in k[1] if i), 0)  # noqa: E731
-        queues = [[k for k in ranked if group(k) == g and k not in pure[:1]] for g in range(nf + 1)]
-        order = pure[:1] + [q[i] for i in range(max(map(len, queues))) for q in queues if i < len(q)]
+        lag_keys = sorted({k[0] for k in ranked}, key=lag)
+        queues = [[[k for k in ranked if k[0] == lk and group(k) == g and k not in pure[:1]] for lk in lag_keys]
+                  for g in range(nf + 1)]
+        order = list(pure[:1])
+        for i in range(max((len(q) for qs in queues for q in qs), default=0)):
+            for qs in queues:
+                order += sorted((q[i] for q in qs if i < len(q)), key=lambda k: summary(pool[k])[0])
         from hnfn_auv.ident.simerror import FREE_RUN_ROWS
 
         spent = 0
@@ -614,7 +636,10 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         with_res = sorted((k for k in pool if k[2] == SCHEDULE and k[1] != zero and not _is_product(k[0])
                            and np.isfinite(summary(pool[k])[0])),
                           key=lambda k: (not admissible(pool[k]), summary(pool[k])[0]))
-        for key, combo, _ in with_res[:CV_ANT_TOP]:
+        ant = with_res[:CV_ANT_TOP]
+        for lk in {k[0] for k in with_res}:
+            ant += [k for k in with_res if k[0] == lk and k not in ant][:max(0, CV_ANT_PER_LAG - sum(a[0] == lk for a in ant))]
+        for key, combo, _ in sorted(ant, key=with_res.index):
             say(f"lag {key}: simulation-error training of the antecedents in every fold")
             add(key, combo, ANTECEDENT)
     # (e) every candidate with a residual, continued beyond its training range (no refit, no training)
@@ -669,7 +694,17 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
 
     # the lowest CV score (a tie keeps the clipped model and the inputs' linear continuation),
     # continued forms held to the stability guard
-    b = next(k for k in sorted(ok, key=lambda k: (rows[k][0], _is_continued(k[2]), _is_held(k[2]))) if stable(k))
+    ranked_ok = sorted(ok, key=lambda k: (rows[k][0], _is_continued(k[2]), _is_held(k[2])))
+    b = next(k for k in ranked_ok if stable(k))
+    lowest_cv = b
+    if CV_LAG_ONE_SE and not explore:
+        # the lags are nested orders, as the ARX orders are: the lowest lag whose best admissible
+        # candidate is within one standard error of the best (paired over the folds, ``_within_one_se``)
+        for lower in sorted({lag(k[0]) for k in ranked_ok if lag(k[0]) < lag(b[0])}):
+            k = next((k for k in ranked_ok if lag(k[0]) == lower and stable(k)), None)
+            if k is not None and k in _within_one_se({k: rows[k][1], b: rows[b][1]}):
+                b = k
+                break
     ok = [k for k in ok if k not in unstable]
     chosen = b
     ref_k = (ref_key, zero, False)
@@ -727,7 +762,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     model.selection_ = {
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
         "fold_blocks": [{"train": f["train"], "held": f["held"]} for f in fl],
-        "best": label(b), "chosen": label(chosen), "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
+        "best": label(b), "chosen": label(chosen),
+        **({"lag_one_se": {"lowest_cv": label(lowest_cv), "taken": label(b)}} if b != lowest_cv else {}), "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
         "residual": {sm.output: (lab[i] if i else "none") + _TRAINED_LABEL[chosen[2]]
                      for sm, i in zip(model.submodels, combo)},
         "cv_nrmse_chosen": dict(zip(model.output_names, rows[chosen][2].tolist())),

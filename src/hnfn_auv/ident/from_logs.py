@@ -98,6 +98,13 @@ def _score(Y, P, names):
 STRUCTURES: tuple[tuple[int, int, bool], ...] = ((1, 1, False), (2, 2, False), (3, 3, False), (1, 1, True), (2, 2, True), (3, 3, True))
 
 
+# Residual HNFN candidates of the log identifier (``backbone_identifier``): the backbone family's
+# two structures (``identifier.RESIDUAL_CANDIDATES``) and a third, local one (entropy threshold 0.1,
+# σ_init 0.2), each at the same three ridges.
+LOG_RESIDUAL_CANDIDATES: tuple[dict, ...] = RESIDUAL_CANDIDATES + tuple(
+    {"entropy_threshold": 0.1, "sigma_init": 0.2, "epochs": 0, "ridge": rid} for rid in (1e-3, 1e-2, 1e-1))
+
+
 def backbone_identifier(input_names, output_names, dt: float, lags: int, hnfn: Mapping | None = None,
                         physics: bool = False, products: Sequence[str] = ()) -> CoupledIdentifier:
     """The default log identifier with lags n: one sub-model per output whose regressors are the ARX
@@ -111,7 +118,7 @@ def backbone_identifier(input_names, output_names, dt: float, lags: int, hnfn: M
     regs = regs + tuple(p for p in products if p not in regs)
     subs = [SubModelSpec(o, regs, True, 0.009, 0.1, 0.0) for o in output_names]
     return CoupledIdentifier(input_names, output_names, subs, dt, hnfn={**LOG_HNFN, **dict(hnfn or {})},
-                             hnfn_candidates=RESIDUAL_CANDIDATES, backbone=True, y_clip=BACKBONE_Y_CLIP,
+                             hnfn_candidates=LOG_RESIDUAL_CANDIDATES, backbone=True, y_clip=BACKBONE_Y_CLIP,
                              x_clip=BACKBONE_X_CLIP)
 
 
@@ -245,7 +252,7 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
         cands = _candidates(local_linear)
         metrics["hnfn_candidate"] = {o: _jsonable(cands[i]) for o, i in getattr(model, "selected_", {}).items()}
     else:
-        metrics["hnfn_candidate"] = {o: ("none (pure backbone)" if i < 0 else _jsonable(RESIDUAL_CANDIDATES[i]))
+        metrics["hnfn_candidate"] = {o: ("none (pure backbone)" if i < 0 else _jsonable(model.hnfn_candidates[i]))
                                      for o, i in model.selected_.items()}
     metrics["regressors"] = {sm.output: list(sm.regressors) for sm in model.submodels}
     metrics["arx_orders"] = {"na": arx.na, "nb": arx.nb}
