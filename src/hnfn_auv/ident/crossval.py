@@ -78,7 +78,7 @@ from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, 
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
-           "admissible_errors", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
+           "CV_ANT_PER_LAG", "CV_LAG_ONE_SE", "admissible_errors", "training_order", "lowest_lag_within_one_se", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
@@ -273,6 +273,33 @@ def _within_one_se(fold_scores: dict) -> list:
         if float(np.mean(d)) <= se + 1e-15:
             out.append(k)
     return out
+
+
+def training_order(ranked: Sequence, first: Sequence, group: Callable, lag: Callable, score: Callable) -> list:
+    """The order in which the candidates get the whole simulation-error schedule, until the budget
+    is spent: ``first`` (the best pure backbone), then round i takes the i-th candidate of every
+    (feed, lag) queue — feed by feed (``group``: 0 the pure backbones, then the feeds of
+    ``RESIDUAL_FEEDS``), within a feed the lags by ``score`` (CV as fitted) of that i-th candidate.
+    ``ranked``: the candidates by CV score as fitted; each queue keeps that order."""
+    lags = sorted({lag(k) for k in ranked})
+    groups = sorted({group(k) for k in ranked})
+    queues = [[[k for k in ranked if lag(k) == n and group(k) == g and k not in first] for n in lags] for g in groups]
+    order = list(first)
+    for i in range(max((len(q) for qs in queues for q in qs), default=0)):
+        for qs in queues:
+            order += sorted((q[i] for q in qs if i < len(q)), key=score)
+    return order
+
+
+def lowest_lag_within_one_se(ranked_ok: Sequence, best, lag: Callable, fold_scores: Callable, stable: Callable = lambda k: True):
+    """The 1-SE rule across lags (``CV_LAG_ONE_SE``): the best (first in ``ranked_ok``, stable)
+    candidate of the lowest lag below ``best``'s whose per-fold scores differ from ``best``'s by a
+    paired mean within one standard error (``_within_one_se``); else ``best``."""
+    for lower in sorted({lag(k) for k in ranked_ok if lag(k) < lag(best)}):
+        k = next((k for k in ranked_ok if lag(k) == lower and stable(k)), None)
+        if k is not None and k in _within_one_se({k: fold_scores(k), best: fold_scores(best)}):
+            return k
+    return best
 
 
 @dataclass
@@ -613,13 +640,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         # 0.099 once trained) was never trained; a lag is a nested order, each must get its share]
         nf = len(RESIDUAL_FEEDS)
         group = lambda k: next(((i - 1) % nf + 1 for i in k[1] if i), 0)  # noqa: E731
-        lag_keys = sorted({k[0] for k in ranked}, key=lag)
-        queues = [[[k for k in ranked if k[0] == lk and group(k) == g and k not in pure[:1]] for lk in lag_keys]
-                  for g in range(nf + 1)]
-        order = list(pure[:1])
-        for i in range(max((len(q) for qs in queues for q in qs), default=0)):
-            for qs in queues:
-                order += sorted((q[i] for q in qs if i < len(q)), key=lambda k: summary(pool[k])[0])
+        order = training_order(ranked, pure[:1], group, lambda k: lag(k[0]), lambda k: summary(pool[k])[0])
         from hnfn_auv.ident.simerror import FREE_RUN_ROWS
 
         spent = 0
@@ -698,13 +719,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     b = next(k for k in ranked_ok if stable(k))
     lowest_cv = b
     if CV_LAG_ONE_SE and not explore:
-        # the lags are nested orders, as the ARX orders are: the lowest lag whose best admissible
-        # candidate is within one standard error of the best (paired over the folds, ``_within_one_se``)
-        for lower in sorted({lag(k[0]) for k in ranked_ok if lag(k[0]) < lag(b[0])}):
-            k = next((k for k in ranked_ok if lag(k[0]) == lower and stable(k)), None)
-            if k is not None and k in _within_one_se({k: rows[k][1], b: rows[b][1]}):
-                b = k
-                break
+        b = lowest_lag_within_one_se(ranked_ok, b, lambda k: lag(k[0]), lambda k: rows[k][1], stable)
     ok = [k for k in ok if k not in unstable]
     chosen = b
     ref_k = (ref_key, zero, False)
