@@ -30,7 +30,7 @@ from hnfn_auv.ident.logs import LogData, LogError, split_log
 from hnfn_auv.ident.metrics import (MODES, excitation_warnings, excursions, input_range_excursions, residual_correlations,
                                     rmse_per_channel, stuck_predictions)
 
-__all__ = ["LogIdentResult", "log_identifier", "backbone_identifier", "identify_log", "split_experiments", "clip_bounds", "write_log_outputs", "LOG_HNFN", "LOG_CANDIDATES",
+__all__ = ["LogIdentResult", "log_identifier", "backbone_identifier", "LOG_RESIDUAL_CANDIDATES", "identify_log", "split_experiments", "clip_bounds", "write_log_outputs", "LOG_HNFN", "LOG_CANDIDATES",
            "LOG_CANDIDATES_LOCAL_LINEAR", "LOCAL_LINEAR_RIDGE_FACTOR"]
 
 # the same off-line HNFN settings as the AUV identifier's [choice]
@@ -100,7 +100,11 @@ STRUCTURES: tuple[tuple[int, int, bool], ...] = ((1, 1, False), (2, 2, False), (
 
 # Residual HNFN candidates of the log identifier (``backbone_identifier``): the backbone family's
 # two structures (``identifier.RESIDUAL_CANDIDATES``) and a third, local one (entropy threshold 0.1,
-# σ_init 0.2), each at the same three ridges.
+# σ_init 0.2), each at the same three ridges [choice, 2026-12-16, from estimation data: a sample's
+# entropy is summed over the regressors, so at one threshold the rule count falls as the residual's
+# dimension grows — on N–P 4's set 1 the two global structures give 2–4 rules at lag 2 (4 regressors),
+# 1–3 at lag 3 and 1–2 at lag 4, and a one-rule HNFN is a sum of one-regressor functions with no
+# interaction; σ_init 0.2 gives 3–5 rules at lag 3. The six-sub-model identifier keeps its grid.]
 LOG_RESIDUAL_CANDIDATES: tuple[dict, ...] = RESIDUAL_CANDIDATES + tuple(
     {"entropy_threshold": 0.1, "sigma_init": 0.2, "epochs": 0, "ridge": rid} for rid in (1e-3, 1e-2, 1e-1))
 
@@ -111,7 +115,7 @@ def backbone_identifier(input_names, output_names, dt: float, lags: int, hnfn: M
     regressors (every input and every output at lags 0..n−1) and, with ``physics``, the products
     of the outputs at lag 0 (``identifier.physics_terms``); a backbone fitted by least squares
     (linear = ARX(n, n), or with the products at a ridge chosen on data set 2) and an HNFN on its
-    residual (candidates ``identifier.RESIDUAL_CANDIDATES``). ``products``: further product
+    residual (candidates ``LOG_RESIDUAL_CANDIDATES``). ``products``: further product
     regressors (``frols.product_pool``; coefficients 0 until the selection gives them one)."""
     base = tuple(input_names) + tuple(output_names)
     regs = lagged_regressors(base, lags) + (physics_terms(output_names) if physics else ())
