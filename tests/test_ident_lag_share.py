@@ -1,5 +1,6 @@
-"""Every lag gets its share of the cross-validation's training, and the lags are chosen like the
-ARX orders (``ident/crossval.py``: ``training_order``, ``CV_ANT_PER_LAG``, ``lowest_lag_within_one_se``)."""
+"""Every lag gets its share of the cross-validation's training (``ident/crossval.py``:
+``training_order``, ``CV_ANT_PER_LAG``), and the opt-in 1-SE rule across lags
+(``lowest_lag_within_one_se``, ``CV_LAG_ONE_SE``, off by default)."""
 
 from __future__ import annotations
 
