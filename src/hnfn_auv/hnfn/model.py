@@ -8,6 +8,7 @@ needed at run time: ``get_params``/``set_params``/``score`` are implemented here
 
 from __future__ import annotations
 
+import copy
 import inspect
 import json
 import math
@@ -641,6 +642,48 @@ class HNFNRegressor:
         w = scaled_ridge_solve(A, yn, float(self.ridge), scale)
         if np.all(np.isfinite(w)):
             self.weights_ = np.ascontiguousarray(w.reshape(self.weights_.shape))
+
+    def ridge_path(self, X: Any, y: Any, ridges) -> list["HNFNRegressor"]:
+        """This model fitted on (X, y) at each ridge of ``ridges``: the same models as
+        ``fit(X, y)`` with ``ridge`` set to each (the entropy structure does not depend on the
+        ridge), with the consequent design and its Gram matrix computed once. Only for a model
+        fitted on exactly (X, y) by least squares alone (``epochs`` 0, ``consequent_init`` "lsq",
+        no DE); a case outside the shared primal solve (a basis-dependent ridge, more consequent
+        terms than samples, a failed solve) is fitted from scratch."""
+        self._check_fitted()
+        if int(self.epochs) != 0 or self.consequent_init != "lsq":
+            raise ValueError("ridge_path: only for a model fitted by least squares alone (epochs 0, consequent_init 'lsq')")
+        X = check_array_2d(X, "X", min_samples=2)
+        y = check_target(y, X.shape[0])
+        params = self.get_params()
+        fresh = lambda r: HNFNRegressor(**{**params, "ridge": float(r)}).fit(X, y)  # noqa: E731
+        Xn, yn = self._xn(X), self._yn(y)
+        A = np.empty((Xn.shape[0], self.weights_.size))
+        K.consequent_design(Xn, self.centers_, self.sigmas_, float(self.eps), float(self.frequency), A)
+        n, p = A.shape
+        if basis_ridge_scale(Xn.shape[1], self.weights_.shape[1], float(self.nonlinear_ridge_factor)) is not None or p > n:
+            return [fresh(r) for r in ridges]
+        out = []
+        with _one_blas_thread():  # the arithmetic of _ridge_solve's primal form, the Gram matrix once
+            row = max(1.0, float(np.mean(np.einsum("ij,ij->i", A, A))) if n else 1.0)
+            G0 = A.T @ A
+            for r in ridges:
+                G = G0.copy()
+                G[np.diag_indices_from(G)] += float(r) * row
+                try:
+                    w = np.linalg.solve(G, A.T @ yn)
+                except np.linalg.LinAlgError:
+                    w = None
+                if w is None or not np.all(np.isfinite(w)):
+                    out.append(fresh(r))
+                    continue
+                m = copy.deepcopy(self)
+                m.ridge = float(r)
+                m.weights_ = np.ascontiguousarray(w.reshape(self.weights_.shape))
+                m.best_train_mse_ = m._mse(Xn, yn)
+                m.train_mse_ = np.empty(0)
+                out.append(m)
+        return out
 
     @property
     def n_rules_(self) -> int:

@@ -74,7 +74,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
+from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, fit_candidates, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve)
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
@@ -372,7 +372,6 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
     terms in the order taken. The positions are the same in every fold: where forward selection
     took fewer than ``FROLS_MAX_TERMS`` terms the options of the last t taken repeat (duplicates,
     never a different model under the same index)."""
-    from hnfn_auv.hnfn import HNFNRegressor
     from hnfn_auv.ident.arx import lstsq_scaled
     from hnfn_auv.ident.frols import forward_select
 
@@ -425,9 +424,9 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
         nh = m.n_hnfn_[j]
         kw = {**m.hnfn, **m.hnfn_per_output.get(sm.output, {}), "de": None}
         r = y - X @ base[1:] - base[0]
-        for cand in m.hnfn_candidates:
-            opts.append((HNFNRegressor(**{**kw, **cand, "de": None}).fit(X[:, :nh], r) if X.shape[0] >= nh + 10 else m.models_[j],
-                         base.copy()))
+        fits = fit_candidates(kw, m.hnfn_candidates, X[:, :nh], r) if X.shape[0] >= nh + 10 else [m.models_[j]] * len(m.hnfn_candidates)
+        for h in fits:
+            opts.append((h, base.copy()))
             o_terms.append([sm.regressors[i] for i in pidx[order]])  # (on the richest backbone)
         if lag_variants:
             col_lag = np.array([lag if kind <= 1 else 0 for kind, _, lag in m._regs[j]])

@@ -594,8 +594,6 @@ class CoupledIdentifier:
         """Step 2b of :meth:`_fit_backbone`: per sub-model, the zero HNFN (the current model's, the
         pure backbone) followed by every HNFN candidate fitted on the backbone's residual on data
         set 1, each on the three feeds of ``RESIDUAL_FEEDS`` (labels ``candidate_labels_``)."""
-        from hnfn_auv.hnfn import HNFNRegressor
-
         say = say or (lambda msg: None)
         if pairs is None:
             pairs = [self._pairs(j, recs1) for j in range(len(self.submodels))]
@@ -612,12 +610,10 @@ class CoupledIdentifier:
                 Xs, Xf = self._clip_products(j, Xs), self._clip_products(j, Xf)
                 lin, nh = self.lin_[j], self.n_hnfn_[j]
                 kw = {**self.hnfn, **self.hnfn_per_output.get(sm.output, {}), "de": None}
-                for cand in self.hnfn_candidates:
-                    for XX, yy in ((X, y), (Xs, ys), (Xf, yf)):
-                        if XX.shape[0] < nh + 10:
-                            continue
-                        r = yy - XX @ lin[1:] - lin[0]
-                        options[j].append(HNFNRegressor(**{**kw, **cand, "de": None}).fit(XX[:, :nh], r))
+                per_feed = [fit_candidates(kw, self.hnfn_candidates, XX[:, :nh], yy - XX @ lin[1:] - lin[0])
+                            for XX, yy in ((X, y), (Xs, ys), (Xf, yf)) if XX.shape[0] >= nh + 10]
+                for i in range(len(self.hnfn_candidates)):  # candidate by candidate, each on its feeds in turn
+                    options[j] += [f[i] for f in per_feed]
                 say(f"{sm.output}: linear backbone + {len(options[j]) - 1} residual HNFN candidates fitted on set 1")
         return options
 
@@ -1162,6 +1158,30 @@ def select_lags(factory, U1, Y1, A1, U2, Y2, A2, lags: Sequence = LAG_RANGE, pro
     best.lags_tried_ = tried
     best.arx_reference_ = {"na": arx.na, "nb": arx.nb, "set2_nrmse": e_arx.tolist()}
     return best, tried
+
+
+def fit_candidates(kw: Mapping, candidates: Sequence[Mapping], X: np.ndarray, r: np.ndarray) -> list:
+    """The HNFN candidates ``candidates`` (each merged over ``kw``, DE off) fitted on (X, r), in
+    order: the same models as fitting each on its own, but candidates that differ only in their
+    ridge and are fitted by least squares alone share one structure and one Gram matrix
+    (``HNFNRegressor.ridge_path``)."""
+    from hnfn_auv.hnfn import HNFNRegressor
+
+    params = [{**kw, **c, "de": None} for c in candidates]
+    models = [HNFNRegressor(**p) for p in params]
+    out: list = [None] * len(models)
+    groups: dict = {}
+    for i, m in enumerate(models):
+        shared = m.epochs == 0 and m.consequent_init == "lsq"
+        key = repr(sorted((k, repr(v)) for k, v in m.get_params().items() if k != "ridge")) if shared else i
+        groups.setdefault(key, []).append(i)
+    for idx in groups.values():
+        first = models[idx[0]].fit(X, r)
+        out[idx[0]] = first
+        if len(idx) > 1:
+            for i, m in zip(idx[1:], first.ridge_path(X, r, [models[i].ridge for i in idx[1:]])):
+                out[i] = m
+    return out
 
 
 # Residual HNFN candidates of the backbone family [choice, fixed for every data set]: two
