@@ -77,6 +77,9 @@ keeps the single hold-out rule of :func:`~hnfn_auv.ident.identifier.select_lags`
 from __future__ import annotations
 
 import copy
+import os
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -215,6 +218,82 @@ def _packed_copy(m, **attrs):
         setattr(c, k, v)
     c._pack()
     return c
+
+
+def _first_hold(m, U, SI, RI, RF) -> int:
+    """The first step at which the input-held model ``m`` (packed layout ``SI, RI, RF``) may hold an
+    input of ``U`` at its range (``kernels.sub_regressors``: an input among the HNFN's regressors
+    beyond the range is held there), or ``len(U)`` if it never does. The inputs are measured, so
+    this is known before the run; a small margin makes the step, if anything, early."""
+    from hnfn_auv.ident.kernels import KIND_INPUT
+
+    SF, n = m._SF, U.shape[0]
+    k_first = n
+    for j in range(SI.shape[0]):
+        lim = SF[j, 7]
+        if not (lim > 0.0 and SF[j, 11] != 0.0):
+            continue
+        ro, N = int(SI[j, 4]), int(SI[j, 7])
+        for q in range(N):
+            kind, idx, lag = (int(v) for v in RI[ro + q])
+            if kind != KIND_INPUT:
+                continue
+            hi, lo = RF[ro + q, 0] + lim * RF[ro + q, 1], RF[ro + q, 0] - lim * RF[ro + q, 1]
+            tol = 1e-9 * (abs(hi) + abs(lo) + 1.0)
+            if lag > 0 and not (lo + tol < 0.0 < hi - tol):  # the input history starts at 0
+                return 0
+            out = np.flatnonzero((U[:, idx] >= hi - tol) | (U[:, idx] <= lo + tol))
+            if out.size:
+                k_first = min(k_first, int(out[0]) + lag)  # U[k] is read at step k + lag
+    return k_first
+
+
+def _free_runs_with_held(m, mh, recs, n_initial):
+    """The free runs of ``m`` and of its input-held form ``mh`` (``_packed_copy(m, u_hold=True)``) on
+    ``recs`` from the common start ``n_initial``, equal bit for bit to ``m.predict(u, y, a,
+    "free_run", n_initial=n_initial)`` and ``mh``'s: the two models compute the same until the first
+    step at which ``mh`` holds an input (:func:`_first_hold`), so that part is run once and ``mh``
+    continues from ``m``'s state there (the kernel's state is the histories and the last prediction;
+    nothing of the run is fed back after the measured start). Where the hold could act inside the
+    measured start, or the two models differ in anything but the hold, each runs whole. [choice:
+    speed, measured 2026-12-16 (docs/benchmarks.md, "The log identifier on two cores"): the held
+    forms' free runs were a quarter of ``hnfn-auv identify``'s time on the speed log, and their first
+    hold comes on average 40 % into a held block]"""
+    from hnfn_auv.ident import kernels as K
+
+    Ps, Phs = [], []
+    lay, lay_h = m._prediction_layout(), mh._prediction_layout()
+    same = (all(np.array_equal(a, b) for a, b in zip(lay, lay_h)) and np.array_equal(m._SF[:, :11], mh._SF[:, :11])
+            and all(np.array_equal(getattr(m, f), getattr(mh, f)) for f in ("_cf", "_sf", "_wf", "_aux_src"))
+            and (m.dt, m.guarded, m.margin, m.pairs_only) == (mh.dt, mh.guarded, mh.margin, mh.pairs_only))
+    for u, y, a in recs:
+        U, Y, A = m._check(u, y, a)
+        ks = _first_hold(mh, U, *lay_h) if same else 0
+        if ks <= max(m.max_lag + 1, int(n_initial or 0)) or ks >= U.shape[0]:  # (no shared part, or no hold at all)
+            P = m.predict(u, y, a, "free_run", n_initial=n_initial)
+            Ps.append(P)
+            Phs.append(P.copy() if same and ks >= U.shape[0] else mh.predict(u, y, a, "free_run", n_initial=n_initial))
+            continue
+        Yfb, Ylearn, Afb = m._masks(Y, A, "free_run", 1, True, 1, n_initial)  # as ``predict``
+        st = m._new_state(*m._initial(Y, A))
+
+        def run(model, layout, st, Yhat, n, k_start):  # as ``CoupledIdentifier._run`` (not adapting), steps k_start .. n − 1
+            SI, RI, RF = layout
+            K.coupled_run(SI, model._SF, RI, RF, model._cf.copy(), model._sf.copy(), model._wf.copy(), model._aux_src, model.dt,
+                          st["hy"], st["hm"], st["hu"], st["aux"], st["xprev"], st["base"], st["bmeas"], st["pred"], st["sens"],
+                          U[:n], Yfb[:n], Ylearn[:n], Afb[:n], False, model.guarded, model.margin, Yhat, k_start, model.pairs_only)
+
+        pre = np.empty((ks, Y.shape[1]))
+        run(m, lay, st, pre, ks, 0)  # steps 0 .. ks − 1, shared (rows 1 .. ks − 1; row ks is the state's prediction)
+        p_ks = st["pred"].copy()
+        st_h = {k: v.copy() for k, v in st.items()}
+        for model, layout, s, into in ((m, lay, st, Ps), (mh, lay_h, st_h, Phs)):
+            P = np.empty_like(Y)
+            run(model, layout, s, P, U.shape[0], ks)  # rows ks + 1 ..
+            P[:ks] = pre
+            P[ks] = p_ks
+            into.append(P)
+    return Ps, Phs
 
 
 def _extrap_copy(m, on: bool):
@@ -424,9 +503,46 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
     candidates are searched, so a gain within the folds' scatter is not taken)."""
     from hnfn_auv.hnfn.model import _one_blas_thread
 
-    with _one_blas_thread():  # small dense solves on shared cores: one BLAS thread is several times faster
+    with _one_blas_thread(), _fold_pool(folds) as threads:  # small dense solves on shared cores: one BLAS thread is several times faster
         return _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products, aux, lag_of or int, arx_keys,
-                          train, explore)
+                          train, explore, threads)
+
+
+# Worker threads that evaluate the folds of one candidate side by side (None: one per available
+# core, at most one per fold; 1: in this thread). [choice, measured 2026-12-16 (docs/benchmarks.md,
+# "The log identifier on two cores"): the folds are independent and their free runs and trainings are
+# compiled kernels that release the GIL (``kernels.coupled_run``, ``simerror.simulate_windows``) and
+# LAPACK solves; threads share the fold models without pickling. Every fold is computed by the same
+# code on its own objects and the results are collected in fold order, so the chosen model and every
+# score are the same for any worker count (tests/test_crossval_workers.py)]. The environment variable
+# HNFN_AUV_CV_WORKERS, if set, gives the count when CV_WORKERS is None (``identify_paper``'s worker
+# processes set it to 1: they already use every core)
+CV_WORKERS: int | None = None
+
+
+@contextmanager
+def _fold_pool(k: int):
+    """A thread pool of ``CV_WORKERS`` workers (at most ``k``), or None for one worker."""
+    n = CV_WORKERS if CV_WORKERS is not None else os.environ.get("HNFN_AUV_CV_WORKERS") or (
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    n = max(1, min(int(n), int(k)))
+    if n == 1:
+        yield None
+        return
+    from hnfn_auv.hnfn.model import _BLAS_LIMITED
+
+    limited = getattr(_BLAS_LIMITED, "on", False)
+
+    def inside_blas_limit():  # the caller holds BLAS at one thread (process-wide): the workers must not enter and leave it again
+        _BLAS_LIMITED.on = limited
+
+    with ThreadPoolExecutor(max_workers=n, initializer=inside_blas_limit, thread_name_prefix="cv-fold") as ex:
+        yield ex
+
+
+def _fold_map(threads, fn, k: int) -> list:
+    """``[fn(0), ..., fn(k - 1)]``, on the ``threads`` (a ``_fold_pool``) when there are any (results in fold order)."""
+    return [fn(i) for i in range(k)] if threads is None else list(threads.map(fn, range(k)))
 
 
 PRODUCT_KEY = "products"  # the key (n, PRODUCT_KEY) of the product-backbone family of lag n
@@ -545,7 +661,7 @@ def _product_residual(i: int, n_res: int) -> int:
 
 
 def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=None, aux=None, lag_of=int, arx_keys=None,
-               train=True, explore=False):
+               train=True, explore=False, threads=None):
     from hnfn_auv.ident.simerror import supports
 
     say = progress or (lambda msg: None)
@@ -574,14 +690,14 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     def family(key, make, options_of, errors):
         """The fold models of ``make()`` fitted on every fold's training records and their options
         (``options_of(model, records)``), or None if a fold cannot be fitted (too few samples)."""
-        models, options = [], []
+        def fold(i):  # the folds are independent: CV_WORKERS threads fit them
+            m = make()
+            tr = pieces(m, fl[i]["train"])
+            m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], [a for _, _, a in tr])
+            return m, options_of(m, tr)
+
         try:
-            for f in fl:
-                m = make()
-                tr = pieces(m, f["train"])
-                m.fit([u for u, _, _ in tr], [y for _, y, _ in tr], [a for _, _, a in tr])
-                models.append(m)
-                options.append(options_of(m, tr))
+            models, options = map(list, zip(*_fold_map(threads, fold, K)))
         except errors:
             return None
         lg = _Lag(key, models, options)
@@ -622,8 +738,8 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         """(K, n_out) normalised held-block errors of ``combo`` at lag ``key``; with ``trained``
         also the trained fold models."""
         lg = fitted[key]
-        E, out = np.empty((K, len(sd))), []
-        for i in range(K):
+
+        def fold(i):  # fold i's errors and model (the folds are independent: CV_WORKERS threads run them)
             m = lg.models[i]
             if _shrink_code(trained):  # the fold models of the base kind, shrunk toward the fold's pure backbone
                 apply(m, lg.options[i], zero)
@@ -632,29 +748,37 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                 base = _base_kind(trained)
                 m = _shrunk_copy(fold_models[(key, combo, base)][i] if base else m, lin_ref,
                                  _shrink_alphas(_shrink_code(trained), len(lin_ref)))
-                out.append(m)
             else:
                 apply(m, lg.options[i], combo)
+            if _is_held(trained) and (key, combo, trained - HELD) in early_held:  # run with its unheld form (below)
+                return early_held[(key, combo, trained - HELD)][i] + (None,)
             if _shrink_code(trained):
                 pass
             elif _is_held(trained):  # the fold models of kind trained − HELD, inputs held
                 base = trained - HELD
                 m = _packed_copy(fold_models[(key, combo, base)][i] if base else m, u_hold=True)
-                out.append(m)
             elif _is_continued(trained):  # the fold models of kind trained − CONTINUED, continued
                 base = trained - CONTINUED
                 m = _extrap_copy(fold_models[(key, combo, base)][i] if base else m, True)
-                out.append(m)
             elif trained == ANTECEDENT:  # continues from the candidate's schedule-trained fold model
                 m = copy.deepcopy(fold_models[(key, combo, SCHEDULE)][i])
                 _train_antecedents(m, pieces(m, fl[i]["train"]))
-                out.append(m)
             elif trained:
                 m = copy.deepcopy(m)
                 _train(m, pieces(m, fl[i]["train"]), trained)
-                out.append(m)
-            E[i] = m.holdout_errors(held[key][i], None, None, SELECTION_MODE, scale=sd, n_initial=start)
-        return E, out
+            recs = held[key][i]
+            if pair_held and not _is_held(trained) and not _shrink_code(trained):  # its input-held form too, from the shared part of the free runs
+                mh = _packed_copy(m, u_hold=True)
+                P, Ph = _free_runs_with_held(m, mh, recs, start)
+                return m.prediction_errors(recs, P, sd, start), m, (mh.prediction_errors(recs, Ph, sd, start), mh)
+            return m.holdout_errors(recs, None, None, SELECTION_MODE, scale=sd, n_initial=start), m, None
+
+        # (the input-held forms, step (f) below, are scored with their unheld forms: ``early_held``)
+        pair_held = CV_HELD and SELECTION_MODE == "free_run" and supports(lg.models[0])
+        res = _fold_map(threads, fold, K)
+        if all(r[2] is not None for r in res):
+            early_held[(key, combo, trained)] = [r[2] for r in res]
+        return np.vstack([r[0] for r in res]), ([r[1] for r in res] if trained else [])
 
     def summary(E):
         per_fold = np.array([_pooled(e) for e in E])
@@ -710,6 +834,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
                     g[j] = best
 
     pool: dict = {}  # (key, combo, trained) -> E
+    early_held: dict = {}  # (key, combo, trained) -> per fold (E, model) of its input-held form (kind HELD + trained)
     last_trained: dict = {}  # (key, combo, training) -> the trained model of the last fold
     fold_models: dict = {}  # (key, combo, training) -> the trained model of every fold
 
