@@ -106,6 +106,8 @@ def test_select_cv_offers_the_refused_candidates_shrunk():
         base = tried[k.split(" +shrunk")[0]]
         # only refused candidates that beat the best admissible one in CV are shrunk
         assert not base["admissible"] and base["cv_score"] < best_plain
+        # ... and lose to the reference by at most CV_SHRINK_BOUND in every fold and output as they are
+        assert np.all(np.array(base["fold_nrmse"]) <= (1 + C.CV_SHRINK_BOUND) * ref + 1e-15)
         F = np.array(r["fold_nrmse"])
         assert r["admissible"] == bool(np.all(np.isfinite(F)) and np.all(F <= (1 + SELECTION_TOLERANCE) * ref + 1e-15))
         assert not np.array_equal(F, np.array(base["fold_nrmse"]))  # a shrunk form is another model
@@ -124,3 +126,28 @@ def test_select_cv_offers_the_refused_candidates_shrunk():
         C.CV_SHRINK = True
     assert not any("+shrunk" in k for k in tried0)
     assert {k: r["cv_score"] for k, r in tried0.items()} == {k: r["cv_score"] for k, r in tried.items() if "+shrunk" not in k}
+
+
+def test_a_candidate_beyond_the_shrink_bound_is_not_shrunk(monkeypatch):
+    """``CV_SHRINK_BOUND``: a refused candidate whose worst fold-and-output ratio to the reference
+    (as it is) exceeds 1 + the bound is not offered shrunk; the others still are, and every
+    unshrunk candidate's scores are unchanged."""
+    names = ("a", "b")
+    U, Y = _two_outputs(600, 1, 0.05)
+    make = lambda n: _no_residual(backbone_identifier(("d",), names, 1.0, n))  # noqa: E731
+    prod = lambda n: _no_residual(backbone_identifier(("d",), names, 1.0, n, products=product_pool(names)))  # noqa: E731
+    run = lambda: select_cv(make, [U[:450]], [Y[:450]], [U[450:]], [Y[450:]], lags=(1,), products=prod, train=False)  # noqa: E731
+    model, tried = run()
+    ref = np.array(tried["lag 1 [none,none]"]["fold_nrmse"])
+    worst = {k.split(" +shrunk")[0]: float(np.max(np.array(tried[k.split(" +shrunk")[0]]["fold_nrmse"]) / ref))
+             for k in tried if "+shrunk" in k}
+    chosen_base = model.selection_["chosen"].split(" +shrunk")[0]
+    assert chosen_base in worst and worst[chosen_base] > 1 + SELECTION_TOLERANCE
+    bound = worst[chosen_base] - 1 - 1e-6  # just below the chosen candidate's worst loss
+    monkeypatch.setattr(C, "CV_SHRINK_BOUND", bound)
+    model2, tried2 = run()
+    bases2 = {k.split(" +shrunk")[0] for k in tried2 if "+shrunk" in k}
+    assert chosen_base not in bases2 and model2.selection_["chosen"].split(" +shrunk")[0] != chosen_base
+    assert all(worst[b] <= 1 + bound + 1e-12 for b in bases2)
+    assert {k: r["cv_score"] for k, r in tried2.items() if "+shrunk" not in k} == \
+        {k: r["cv_score"] for k, r in tried.items() if "+shrunk" not in k}

@@ -89,7 +89,7 @@ from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, 
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve, fit_candidates)
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
-           "CV_ANT_PER_LAG", "CV_LAG_ONE_SE", "admissible_errors", "training_order", "lowest_lag_within_one_se", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
+           "CV_ANT_PER_LAG", "CV_LAG_ONE_SE", "CV_SHRINK_BOUND", "admissible_errors", "training_order", "lowest_lag_within_one_se", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
@@ -151,6 +151,20 @@ CV_SHRINK_JOINT = True
 # compute budget, the same for every data set, as CV_TRAIN_BUDGET: a record of a few hundred
 # samples shrinks every refused candidate, the 10 000-sample three-output speed log about two]
 CV_SHRINK_BUDGET = 600_000
+# a refused candidate is shrunk only if, as it is (α = 1), no fold and output is worse than the
+# reference's by more than this (relative; the issue's "never more than 5 % worse than ARX")
+# [choice, 2026-12-16 (branch i10np4), from estimation data: the shrink trades a loss that falls
+# as α² against a gain linear in α, but where the loss is a cross effect through the coupled free
+# run (an output whose sub-model the candidate leaves unchanged, fed a changed one) it falls about
+# linearly in α (KVLCC2's v products, r in fold 2: 1.042 → 1.033 → 1.023 → 1.012 at α 1 → ¼), so a
+# small α hides the loss under the 1 % tolerance without trading it away; how large a loss the grid
+# may hide is bounded by the promise itself: a candidate more than 5 % worse than ARX somewhere at full
+# strength is not brought in by scaling. On KVLCC2 (estimation folds) the local residual structure's v
+# candidates lose u by 5.09–5.60 % in fold 2 as fitted (their continued form also v by 45 % in fold 0)
+# and were chosen at α ¼ (u 1.009 in fold 2); main's products (r 1.021 in fold 2) and the glider's w
+# residual (pitch 1.019 in fold 1) stay offered; docs/benchmarks.md, "N–P 4 on main by the local
+# residual structure"]
+CV_SHRINK_BOUND = 0.05
 
 
 def _shrink_code(trained) -> int:
@@ -785,6 +799,7 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         refused = sorted((k for k in pool if k[0] in same and not _is_held(k[2]) and not admissible(pool[k])
                           and summary(pool[k])[0] < best_ok
                           and not _shrink_code(k[2]) and (k[1] != zero or _base_kind(k[2]) % CONTINUED)
+                          and admissible_errors(pool[k], pool[(ref_key, zero, False)], CV_SHRINK_BOUND)
                           and supports(fitted[k[0]].models[0])),
                          key=lambda k: (summary(pool[k])[0], _is_continued(k[2])))
         taken: list = []
