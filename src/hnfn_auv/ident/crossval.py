@@ -63,6 +63,8 @@ cross-validation"):
   HNFN scaled by α (the same fold models: no refit, no training), α from ``SHRINK_ALPHAS`` chosen
   greedily sub-model by sub-model from α = 0 (the reference) under the same admissibility and
   score; a trained candidate by one α for every sub-model (``CV_SHRINK_JOINT``). α = 0 is the reference, α = 1 the candidate; the model class is unchanged.
+  Only candidates within ``CV_SHRINK_BOUND`` (5 %) of the reference in every fold and output as
+  they are: the shrink does not hide a larger loss.
 * **Choice**: the admissible candidate with the lowest CV score (a tie keeps the clipped model,
   the inputs' linear continuation and the unshrunk candidate).
 * **Final fit** (``CV_REFIT``): the chosen structure refitted on the whole estimation record
