@@ -75,7 +75,7 @@ def forward_select(forced: np.ndarray, candidates: np.ndarray, y: np.ndarray, ma
     return chosen, errs
 
 
-def product_pool(outputs, inputs=(), input_squares: bool = True) -> tuple[str, ...]:
+def product_pool(outputs, inputs=()) -> tuple[str, ...]:
     """The candidate nonlinear terms of the log identifier's backbone, all at lag 0: every product
     of two fed-back outputs, squares included (``"u*r"``, ``"v*v"``: Coriolis / centripetal and
     second-order terms), |y|y of each (``"|u|*u"``: quadratic damping), every product of three
@@ -84,9 +84,7 @@ def product_pool(outputs, inputs=(), input_squares: bool = True) -> tuple[str, .
     (``"u*delta"``). The same pool for every data set; forward selection picks from it per sub-model.
     [choice: degree 3 of the outputs only — C(n+2, 3) terms, 10 for three outputs — and at lag 0
     only: the cube of the current output is the restoring term of a hardening spring discretised;
-    lagged copies would multiply the pool by the lag]
-    ``input_squares=False`` leaves the degree-2 terms of the inputs out (``"d*d"``, ``"|d|*d"``) and keeps
-    every output times every input (the log identifier's default pool, ``from_logs.identify_log``)."""
+    lagged copies would multiply the pool by the lag]"""
     from itertools import combinations_with_replacement
 
     def sq(names):
@@ -94,4 +92,4 @@ def product_pool(outputs, inputs=(), input_squares: bool = True) -> tuple[str, .
         return tuple(f"{a}*{b}" for i, a in enumerate(names) for b in names[i:]) + tuple(f"|{a}|*{a}" for a in names)
 
     cubes = tuple("*".join(c) for c in combinations_with_replacement(list(outputs), 3))
-    return sq(outputs) + cubes + (sq(inputs) if input_squares else ()) + tuple(f"{y}*{u}" for y in outputs for u in inputs)
+    return sq(outputs) + cubes + sq(inputs) + tuple(f"{y}*{u}" for y in outputs for u in inputs)

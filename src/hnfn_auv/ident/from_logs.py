@@ -205,16 +205,7 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
         if physics:  # the opt-in product family keeps the single hold-out of data set 2
             model, tried = select_lags(make, U1, Y1, None, U2, Y2, None, LAG_RANGE, say)
         else:  # the default: blocked cross-validation over the estimation records
-            # [choice: the products of the outputs and every output times every input (bilinear terms), not the
-            # inputs' own squares. An input's effect that depends on the state is the first nonlinearity of a
-            # vehicle (a control force ∝ speed × deflection, a buoyancy or a thrust acting along the attitude:
-            # w ∝ B·sin θ), and an output × input term is clipped to its training range like every degree-2
-            # term; the inputs' squares stay out (measured 2026-12-16, not blind: with them the glider's CV took a
-            # quadratic input term that extrapolated badly; docs/identification.md, item 9). Fixed from the
-            # glider's estimation CV (the w sub-model took pitch·pump_vol, pitch·mot_pwr, pitch², better than the
-            # ARX reference in every fold and output) before any validation run with it; docs/benchmarks.md,
-            # "Glider: output × input products"]
-            pool = product_pool(ref.output_names, ref.input_names, input_squares=False)
+            pool = product_pool(ref.output_names)  # products of the outputs only: with the inputs see docs/identification.md
             with_products = lambda n: backbone_identifier(ref.input_names, ref.output_names, ref.dt, n, hnfn, products=pool)  # noqa: E731
             model, tried = select_cv(make, U1, Y1, U2, Y2, LAG_RANGE, say, products=with_products)
         struct_info = {"family": "linear backbone + HNFN residual", "lags": model.max_lag + 1,
