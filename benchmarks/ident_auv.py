@@ -231,7 +231,8 @@ def bench_log(name, log, say, validation=None):
                          "fit_s": info.get("fit_s"), "error": info.get("error"), "version": info.get("version")}
     return {"channels": names, "units": {n: res.log.units.get(n, "as in the file") for n in names}, "models": out,
             "validation_std": res.metrics["validation_std"], "warnings": res.metrics["diagnostics"]["warnings"],
-            "excursions_free_run": res.metrics["diagnostics"]["excursions"]["free_run"], "total_s": total}
+            "excursions_free_run": res.metrics["diagnostics"]["excursions"]["free_run"], "total_s": total,
+            "free_run_within_estimation_range": res.metrics["free_run_within_estimation_range"]}
 
 
 KVLCC2_SCALE = 45.7  # the SIMMAN 2008 KVLCC2 models' scale factor (ship_data_kvlcc2_model.yml)
@@ -526,6 +527,10 @@ def main(argv=None):
         print(_md_table(results[key]) + "\n")
         for w in results[key].get("warnings", []):
             print(f"- warning: {w}")
+        wr = results[key].get("free_run_within_estimation_range")
+        if wr and wr["samples"] < wr["of"] and wr["ratio_hnfn_to_arx"]:  # the part before the first input excursion
+            print(f"- before the first input excursion ({wr['samples']} of {wr['of']} samples): HNFN / ARX "
+                  + ", ".join(f"{c} {r:.3f}" for c, r in wr["ratio_hnfn_to_arx"].items() if r is not None))
         for line in _veto_lines(results[key]["models"].get("HNFN", {}).get("cv_vetoed")):
             print(line)
         print()

@@ -8,7 +8,7 @@ import pytest
 
 from hnfn_auv.ident.from_logs import identify_log
 from hnfn_auv.ident.logs import LogData
-from hnfn_auv.ident.metrics import input_range_excursions
+from hnfn_auv.ident.metrics import first_input_excursion, input_range_excursions
 
 
 def test_counts_and_first_time_of_inputs_beyond_the_estimation_range():
@@ -29,6 +29,18 @@ def test_counts_and_first_time_of_inputs_beyond_the_estimation_range():
     assert input_range_excursions(t, U_val, U_est, ("batt", "mot"))[0]["mot"]["count"] == 0
     U_val[5, 1] = 6.3 + 0.015 * 6.3
     assert input_range_excursions(t, U_val, U_est, ("batt", "mot"))[0]["mot"]["count"] == 1
+
+
+def test_first_input_excursion_is_the_first_row_outside_the_widened_range():
+    U_est = np.column_stack([np.linspace(-1, 1, 50), np.linspace(0, 6.3, 50)])
+    U_val = np.column_stack([np.zeros(20), np.full(20, 3.0)])
+    assert first_input_excursion(U_val, U_est) == 20  # none leaves: the whole record
+    U_val[3, 0] = np.nan  # missing, not an excursion
+    U_val[7, 1] = 6.3 + 0.005 * 6.3  # within the 1 % margin
+    U_val[11, 0] = -1.0 - 0.015 * 2.0  # beyond it, below
+    U_val[15, 1] = 9.0
+    assert first_input_excursion(U_val, U_est) == 11
+    assert first_input_excursion(U_val, U_est, margin=0.0) == 7
 
 
 def _log(u, source):
@@ -55,3 +67,12 @@ def test_identify_log_reports_validation_inputs_beyond_the_estimation_range(monk
     assert d["inputs_outside_estimation_range"]["val.csv"]["d"]["count"] == 10
     assert d["inputs_outside_estimation_range"]["val.csv"]["d"]["first_time"] == 50.0
     assert any("'d' leaves its estimation range" in w and "(val.csv)" in w for w in d["warnings"])
+    # the free run scored before the first excursion (sample 100, t = 50), by hand from the predictions
+    w = res.metrics["free_run_within_estimation_range"]
+    k0 = max(res.model.max_lag + 1, res.arx.na, res.arx.nb)
+    assert w["samples"] == 100 - k0 and w["of"] == 150 - k0 and w["first_excursion_time"] == [50.0]
+    y = res.sets["validation"][0].Y[k0:100, 0]
+    for key, m in (("hnfn", "hnfn_free_run"), ("arx", "arx_free_run")):
+        assert w[key]["y"] == pytest.approx(np.sqrt(np.mean((res.predictions[m][0][k0:100, 0] - y) ** 2)), rel=1e-12)
+    assert w["ratio_hnfn_to_arx"]["y"] == pytest.approx(w["hnfn"]["y"] / w["arx"]["y"])
+    assert w["hnfn"]["y"] != pytest.approx(res.metrics["hnfn"]["free_run"]["y"])  # not the whole record's score

@@ -27,8 +27,8 @@ from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_CANDIDATES, CoupledId
 from hnfn_auv.ident.crossval import reference_arx, select_cv
 from hnfn_auv.ident.frols import product_pool
 from hnfn_auv.ident.logs import LogData, LogError, split_log
-from hnfn_auv.ident.metrics import (MODES, excitation_warnings, excursions, input_range_excursions, residual_correlations,
-                                    rmse_per_channel, stuck_predictions)
+from hnfn_auv.ident.metrics import (MODES, excitation_warnings, excursions, first_input_excursion, input_range_excursions,
+                                    residual_correlations, rmse_per_channel, stuck_predictions)
 
 __all__ = ["LogIdentResult", "log_identifier", "backbone_identifier", "identify_log", "split_experiments", "clip_bounds", "write_log_outputs", "LOG_HNFN", "LOG_CANDIDATES",
            "LOG_CANDIDATES_LOCAL_LINEAR", "LOCAL_LINEAR_RIDGE_FACTOR"]
@@ -238,6 +238,7 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
     fr_h, fr_a = metrics["hnfn"]["free_run"], metrics["arx"]["free_run"]
     metrics["free_run_ratio_hnfn_to_arx"] = {n: (fr_h[n] / fr_a[n] if fr_a[n] and np.isfinite(fr_a[n]) else None) for n in names}
     metrics["validation_std"] = sd
+    metrics["free_run_within_estimation_range"] = _within_range(sets, preds, names, k0)
     metrics["hnfn_beats_arx_free_run"] = {n: bool(np.isfinite(fr_h[n]) and fr_h[n] < fr_a[n]) for n in names}
     metrics["n_rules"] = model.n_rules
     metrics["hnfn_structure"] = struct_info
@@ -254,6 +255,32 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
     metrics["diagnostics"] = _diagnostics(model, sets, preds, names, k0)
     return LogIdentResult(log=ref, parts={k: v[0] for k, v in sets.items()}, model=model, arx=arx, metrics=metrics, predictions=preds,
                           timing_s={"hnfn_fit": t_hnfn, "arx_fit": t_arx}, sets=sets)
+
+
+WITHIN_RANGE_MIN = 10  # samples: fewer scored before the first input excursion give no score
+
+
+def _within_range(sets, preds, names, k0) -> dict:
+    """The validation free run scored only before each record's first input excursion
+    (``metrics.first_input_excursion``): HNFN and ARX from the same k0 measured samples, every
+    input so far within the estimation records' range. [choice: a free run carries an
+    extrapolation's error on after it, so the score stops at the first sample an input leaves the
+    range rather than skipping such samples; it reports, it chooses nothing — the default's score is
+    the whole record's. The glider dive's validation part leaves the thruster's range at its sample
+    186 of 236 (t = 9048 s): its miss of ≤ 0.9 × ARX is then split into what the estimation data covers
+    and what it does not (docs/benchmarks.md, "Glider: output × input products")]"""
+    Ue = np.vstack([p.U for p in sets["set1"] + sets["set2"]])
+    cut = [first_input_excursion(p.U, Ue) for p in sets["validation"]]
+    n = sum(max(c - k0, 0) for c in cut)
+    out: dict = {"samples": int(n), "of": int(sum(max(p.n - k0, 0) for p in sets["validation"])),
+                 "first_excursion_time": [float(p.t[c]) if c < p.n else None for p, c in zip(sets["validation"], cut)]}
+    if n < WITHIN_RANGE_MIN:
+        return {**out, "hnfn": None, "arx": None, "ratio_hnfn_to_arx": None}
+    Y = np.vstack([p.Y[k0:c] for p, c in zip(sets["validation"], cut) if c > k0])
+    h, a = ([np.vstack([P[k0:c] for P, c in zip(preds[f"{m}_free_run"], cut) if c > k0]) for m in ("hnfn", "arx")])
+    sh, sa = _score(Y, h, names), _score(Y, a, names)
+    return {**out, "hnfn": sh, "arx": sa,
+            "ratio_hnfn_to_arx": {o: (sh[o] / sa[o] if sa[o] and np.isfinite(sa[o]) else None) for o in names}}
 
 
 MAX_ABS_VALUE = 1e100  # larger numbers overflow the squares of the least-squares fits

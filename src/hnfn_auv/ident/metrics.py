@@ -249,3 +249,16 @@ def input_range_excursions(t: np.ndarray, U_val: np.ndarray, U_est: np.ndarray, 
             f"in {ex[n]['count']} of {len(t)} validation samples, first at t = {ex[n]['first_time']:.6g}: the validation error "
             "there measures extrapolation" for j, n in enumerate(names) if ex[n]["count"]]
     return ex, msgs
+
+
+def first_input_excursion(U_val: np.ndarray, U_est: np.ndarray, margin: float = INPUT_RANGE_MARGIN) -> int:
+    """Index of the first validation sample with an input outside the estimation records' range
+    widened by ``margin`` × its span (the test of :func:`input_range_excursions`); ``len(U_val)`` if
+    none leaves it. A free run scored before this sample is scored where the estimation data speaks:
+    its every input so far lies within what the model was fitted on."""
+    U_val = np.asarray(U_val, dtype=float)
+    lo, hi = np.nanmin(U_est, axis=0), np.nanmax(U_est, axis=0)
+    pad = margin * (hi - lo)
+    out = (U_val < lo - pad) | (U_val > hi + pad)  # NaN compares False: a missing sample is not an excursion
+    rows = np.flatnonzero(out.any(axis=1))
+    return int(rows[0]) if rows.size else len(U_val)
