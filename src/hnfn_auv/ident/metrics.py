@@ -234,6 +234,13 @@ def excitation_warnings(U_est: np.ndarray, U_val: np.ndarray, names: Sequence[st
 INPUT_RANGE_MARGIN = 0.01
 
 
+def _estimation_range(U_est: np.ndarray, margin: float):
+    """Per input: the estimation records' range (lo, hi) and the same widened by ``margin`` × its span."""
+    lo, hi = np.nanmin(U_est, axis=0), np.nanmax(U_est, axis=0)
+    pad = margin * (hi - lo)
+    return lo, hi, lo - pad, hi + pad
+
+
 def input_range_excursions(t: np.ndarray, U_val: np.ndarray, U_est: np.ndarray, names: Sequence[str],
                            margin: float = INPUT_RANGE_MARGIN) -> tuple[dict, list[str]]:
     """Validation inputs outside the range the estimation records span, widened by ``margin`` × its
@@ -242,9 +249,8 @@ def input_range_excursions(t: np.ndarray, U_val: np.ndarray, U_est: np.ndarray, 
     extrapolates there, and the validation error there measures the extrapolation (e.g. the glider
     dive: 80 % of ARX's squared w error on its validation part lies in the 42 samples of a climb
     whose thruster command exceeds every estimation sample; docs/benchmarks.md)."""
-    lo, hi = np.nanmin(U_est, axis=0), np.nanmax(U_est, axis=0)
-    pad = margin * (hi - lo)
-    ex = excursions(t, U_val, lo - pad, hi + pad, names)
+    lo, hi, lo_w, hi_w = _estimation_range(U_est, margin)
+    ex = excursions(t, U_val, lo_w, hi_w, names)
     msgs = [f"input {n!r} leaves its estimation range [{lo[j]:.4g}, {hi[j]:.4g}] (by more than {100 * margin:g} % of its span) "
             f"in {ex[n]['count']} of {len(t)} validation samples, first at t = {ex[n]['first_time']:.6g}: the validation error "
             "there measures extrapolation" for j, n in enumerate(names) if ex[n]["count"]]
@@ -257,8 +263,7 @@ def first_input_excursion(U_val: np.ndarray, U_est: np.ndarray, margin: float = 
     none leaves it. A free run scored before this sample is scored where the estimation data speaks:
     its every input so far lies within what the model was fitted on."""
     U_val = np.asarray(U_val, dtype=float)
-    lo, hi = np.nanmin(U_est, axis=0), np.nanmax(U_est, axis=0)
-    pad = margin * (hi - lo)
-    out = (U_val < lo - pad) | (U_val > hi + pad)  # NaN compares False: a missing sample is not an excursion
+    _, _, lo_w, hi_w = _estimation_range(U_est, margin)
+    out = (U_val < lo_w) | (U_val > hi_w)  # NaN compares False: a missing sample is not an excursion
     rows = np.flatnonzero(out.any(axis=1))
     return int(rows[0]) if rows.size else len(U_val)
