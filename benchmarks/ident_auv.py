@@ -32,8 +32,10 @@ Protocol (fixed before the run, the same for every data set)
   free-run score on data set 2. "ARX (set-2 orders)": the earlier baseline, ``ARXModel.select`` (fitted
   on set 1, orders chosen on set 2), beside it.
 * SysIdentPy 0.9.0 FROLS polynomial NARX (degree 2, lags 2, AIC term selection, least squares), one
-  MISO model per output, trained on sets 1 + 2 joined (it takes one record), run in ``.venv-peers``
-  (``benchmarks/setup_peers.sh``); missing → its column is empty.
+  MISO model per output from the inputs and that output's own lags (not the other outputs), trained on
+  sets 1 + 2 joined (it takes one record), run in ``.venv-peers`` (``benchmarks/setup_peers.sh``);
+  missing → its column is empty. The JSON keeps each output's chosen terms and coefficients
+  (``SysIdentPy`` → ``terms``).
 * Splits: one record → contiguous 60/20/20 % (set 1 / set 2 / validation); an estimation record
   and a separate validation record → the estimation record 75/25 % (set 1 / set 2), the
   validation record whole (``identify --validation-data``).
@@ -93,8 +95,9 @@ from sysidentpy.parameter_estimation import LeastSquares
 d = np.load(sys.argv[1])
 U1, Y1, Uv, Yv = d["U1"], d["Y1"], d["Uv"], d["Yv"]
 lag = int(d["lag"])
+from sysidentpy.utils.display_results import results
 out = {"pred": [], "fit_s": 0.0, "version": __import__("sysidentpy").__version__}
-preds = []
+preds, terms = [], []
 for i in range(Y1.shape[1]):
     t0 = time.perf_counter()
     m = FROLS(ylag=lag, xlag=[list(range(1, lag + 1))] * U1.shape[1] if U1.shape[1] > 1 else lag,
@@ -102,10 +105,11 @@ for i in range(Y1.shape[1]):
               estimator=LeastSquares())
     m.fit(X=U1, y=Y1[:, i:i + 1])
     out["fit_s"] += time.perf_counter() - t0
+    terms.append([[str(a), float(b)] for a, b, _ in results(m.final_model, m.theta, m.err, m.n_terms, err_precision=8, dtype="sci")])
     p = m.predict(X=Uv, y=Yv[:lag, i:i + 1])
     preds.append(np.asarray(p, dtype=float).ravel()[: Yv.shape[0]])
 np.save(sys.argv[2], np.column_stack(preds))
-print(json.dumps({"fit_s": out["fit_s"], "version": out["version"]}))
+print(json.dumps({"fit_s": out["fit_s"], "version": out["version"], "terms": terms}))
 """
 
 
@@ -228,7 +232,9 @@ def bench_log(name, log, say, validation=None):
         preds.append(P)
     ok = all(P is not None for P in preds)
     out["SysIdentPy"] = {"rmse": rmse_cols(Yv, np.vstack([P[k0:] for P in preds]), names) if ok else None,
-                         "fit_s": info.get("fit_s"), "error": info.get("error"), "version": info.get("version")}
+                         "fit_s": info.get("fit_s"), "error": info.get("error"), "version": info.get("version"),
+                         # each output's final model: [term, coefficient] (SysIdentPy's names: y = that output, x1.. = the inputs)
+                         "terms": dict(zip(names, info["terms"])) if info.get("terms") else None}
     return {"channels": names, "units": {n: res.log.units.get(n, "as in the file") for n in names}, "models": out,
             "validation_std": res.metrics["validation_std"], "warnings": res.metrics["diagnostics"]["warnings"],
             "excursions_free_run": res.metrics["diagnostics"]["excursions"]["free_run"], "total_s": total}
