@@ -37,7 +37,9 @@ cross-validation"):
   search from ARX, under the same admissibility, the same score; the ``CV_PRODUCT_TRAIN_TOP``
   best product candidates with terms (as fitted) also compete after the whole simulation-error
   schedule (backbone coefficients of the terms taken and the consequents; terms left out stay
-  out), outside ``CV_TRAIN_BUDGET``.
+  out), outside ``CV_TRAIN_BUDGET``. With ``CV_SPARSE`` (off: measured and not kept) a product family's
+  sub-models also get sparse backbones (``sparse_options``: the own output's lags and the first
+  1..``SPARSE_MAX_TERMS`` of the other linear regressors and the intercept by forward selection).
 * **Score.** Free-run RMSE of every output on the held block, divided by the output's standard
   deviation over the whole estimation record; per fold the root mean square over the outputs;
   the CV score is the mean over the folds. Every candidate, whatever its lag, starts from the
