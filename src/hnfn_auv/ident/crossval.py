@@ -37,9 +37,7 @@ cross-validation"):
   search from ARX, under the same admissibility, the same score; the ``CV_PRODUCT_TRAIN_TOP``
   best product candidates with terms (as fitted) also compete after the whole simulation-error
   schedule (backbone coefficients of the terms taken and the consequents; terms left out stay
-  out), outside ``CV_TRAIN_BUDGET``. With ``CV_SPARSE`` (off: measured and not kept) a product family's
-  sub-models also get sparse backbones (``sparse_options``: the own output's lags and the first
-  1..``SPARSE_MAX_TERMS`` of the other linear regressors and the intercept by forward selection).
+  out), outside ``CV_TRAIN_BUDGET``.
 * **Score.** Free-run RMSE of every output on the held block, divided by the output's standard
   deviation over the whole estimation record; per fold the root mean square over the outputs;
   the CV score is the mean over the folds. Every candidate, whatever its lag, starts from the
@@ -507,23 +505,6 @@ FROLS_RIDGES = (None, 1e-2, 1.0)
 # simulation-error schedule, outside CV_TRAIN_BUDGET [choice: speed; the forward-selected terms are
 # one-step fits, the schedule refits their coefficients for the free run, as every other family's]
 CV_PRODUCT_TRAIN_TOP = 2
-# sparse backbones (``m.option_sparse``: the log identifier's product families): per sub-model also the
-# linear backbone reduced to its own output's lags and the first t = 1..SPARSE_MAX_TERMS of its other
-# regressors and the intercept, in the order forward selection takes them (``frols.forward_select``
-# with only the own output's lags forced), refitted by least squares [choice, 2026-12-16, from the
-# KVLCC2 zig-zag's estimation record only (docs/benchmarks.md, "KVLCC2: sparse backbones"): every ARX
-# sub-model carries every signal and an intercept, so a yaw rate that is odd in (rudder, sway, yaw)
-# still gets an offset and a surge term, whose bias the coupled free run feeds to the others; the
-# sub-models of ARX are the simplest members of the family below it, and which of its terms carry
-# information is a question the blocked CV answers like every other. The pool is the linear
-# regressors only: the product terms have their options above. SPARSE_MAX_TERMS as FROLS_MAX_TERMS]
-SPARSE_MAX_TERMS = 3
-# offer the sparse backbones (False: not offered, the options as before). Measured 2026-12-16 and
-# not kept: on the KVLCC2 zig-zag the CV chose yaw without intercept and surge term, shrunk ¼ toward
-# ARX, beside v's product terms (every fold and output within 1 % of ARX, CV 0.382 against 0.394), and
-# on validation v came out 1.067 × ARX (r 0.958, u 1.000): the 5 % bound broken (docs/benchmarks.md,
-# "KVLCC2: sparse backbones")
-CV_SPARSE = False
 
 
 def _is_product(key) -> bool:
@@ -546,7 +527,6 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
 
     options, terms = [], []
     nr = len(FROLS_RIDGES)
-    sparse = CV_SPARSE and bool(getattr(m, "option_sparse", False))
     # ``m.option_lags`` (the six-sub-model identifier's product family, ``auv.fit_auv_identifier``):
     # after the options above, every sub-model also gets the backbone options (ARX part + the first
     # t terms, padded the same way) with its linear part at each lower lag L (its columns of lag
@@ -609,10 +589,6 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
                 o, t_ = backbone_options(lin_L, order_L, (m.models_[j], v))
                 opts += o
                 o_terms += t_
-        if sparse:
-            o, t_ = sparse_options(m, j, X, y, lin)
-            opts += o
-            o_terms += t_
         options.append(opts)
         opt_terms.append(o_terms)
         terms.append([sm.regressors[i] for i in pidx[order]])
@@ -622,50 +598,10 @@ def product_options(m, recs) -> tuple[list[list], list[list[str]]]:
     labels += [f"products:{FROLS_MAX_TERMS}+{i}:one-step" for i in range(len(m.hnfn_candidates))]
     if lag_variants:
         labels += [f"lag {L}" + ("" if lab == "none" else " " + lab) for L in range(n_lag - 1, 0, -1) for lab in block]
-    if sparse:
-        labels += [f"sparse:{t}" for t in range(1, SPARSE_MAX_TERMS + 1)]
     m.option_terms_ = opt_terms  # the product terms of every option of every sub-model
     m.candidate_labels_ = labels
     m.product_terms_ = terms
     return options, terms
-
-
-def sparse_options(m, j: int, X: np.ndarray, y: np.ndarray, lin: np.ndarray) -> tuple[list, list[list[str]]]:
-    """The sparse backbone options of sub-model ``j`` of a product-family model ``m`` (``SPARSE_MAX_TERMS``
-    above): on its training pairs ``X, y`` (``m._pairs``) with linear columns ``lin``, the backbone of its
-    own output's lags and the first t of its other linear regressors and the intercept in the order
-    forward selection takes them (the own lags forced), least squares, every other coefficient 0, for
-    t = 1..``SPARSE_MAX_TERMS``; ``(options, kept terms)``, padded as ``product_options``' (where
-    selection took fewer terms the last option repeats; none taken: the linear backbone)."""
-    from hnfn_auv.ident.arx import lstsq_scaled
-    from hnfn_auv.ident.frols import forward_select
-    from hnfn_auv.ident.kernels import KIND_OUTPUT
-
-    o_idx = m.output_names.index(m.submodels[j].output)
-    regs = m._regs[j]
-    own = np.array([q for q in lin if regs[q][0] == KIND_OUTPUT and regs[q][1] == o_idx], dtype=np.int64)
-    others = np.array([q for q in lin if q not in set(own.tolist())], dtype=np.int64)
-    one = np.ones((X.shape[0], 1))
-    # at most one term fewer than the pool (all of it is the linear backbone itself)
-    order, _ = forward_select(X[:, own], np.column_stack([X[:, others], one]), y, min(SPARSE_MAX_TERMS, others.size))
-    names = list(m.submodels[j].regressors)
-    opts, kept = [], []
-    for t in range(1, len(order) + 1):
-        take = [int(i) for i in order[:t]]
-        cols = np.concatenate([own, others[[i for i in take if i < others.size]]]).astype(np.int64)
-        icpt = others.size in take
-        A = np.column_stack([X[:, cols]] + ([one] if icpt else []))
-        th = lstsq_scaled(A, y[:, None])[:, 0]
-        v = np.zeros(X.shape[1] + 1)
-        v[1:][cols] = th[:cols.size]
-        v[0] = th[-1] if icpt else 0.0
-        opts.append((m.models_[j], v))
-        kept.append([names[others[i]] if i < others.size else "1" for i in take])
-    if not opts:
-        opts, kept = [(m.models_[j], m.lin_[j].copy())], [[]]
-    opts += opts[-1:] * (SPARSE_MAX_TERMS - len(opts))
-    kept += kept[-1:] * (SPARSE_MAX_TERMS - len(kept))
-    return opts, kept
 
 
 def _product_residual(i: int, n_res: int) -> int:

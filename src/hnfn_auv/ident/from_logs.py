@@ -105,17 +105,14 @@ def backbone_identifier(input_names, output_names, dt: float, lags: int, hnfn: M
     of the outputs at lag 0 (``identifier.physics_terms``); a backbone fitted by least squares
     (linear = ARX(n, n), or with the products at a ridge chosen on data set 2) and an HNFN on its
     residual (candidates ``identifier.RESIDUAL_CANDIDATES``). ``products``: further product
-    regressors (``frols.product_pool``; coefficients 0 until the selection gives them one); with them the
-    cross-validation can also offer each sub-model sparse backbones (``crossval.CV_SPARSE``, off by default)."""
+    regressors (``frols.product_pool``; coefficients 0 until the selection gives them one)."""
     base = tuple(input_names) + tuple(output_names)
     regs = lagged_regressors(base, lags) + (physics_terms(output_names) if physics else ())
     regs = regs + tuple(p for p in products if p not in regs)
     subs = [SubModelSpec(o, regs, True, 0.009, 0.1, 0.0) for o in output_names]
-    m = CoupledIdentifier(input_names, output_names, subs, dt, hnfn={**LOG_HNFN, **dict(hnfn or {})},
-                          hnfn_candidates=RESIDUAL_CANDIDATES, backbone=True, y_clip=BACKBONE_Y_CLIP,
-                          x_clip=BACKBONE_X_CLIP)
-    m.option_sparse = bool(products)  # with products the sparse backbones may compete too (crossval.CV_SPARSE, off)
-    return m
+    return CoupledIdentifier(input_names, output_names, subs, dt, hnfn={**LOG_HNFN, **dict(hnfn or {})},
+                             hnfn_candidates=RESIDUAL_CANDIDATES, backbone=True, y_clip=BACKBONE_Y_CLIP,
+                             x_clip=BACKBONE_X_CLIP)
 
 
 def _as_logs(x) -> list[LogData]:
