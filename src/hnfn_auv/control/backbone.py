@@ -62,6 +62,7 @@ from typing import Any, Literal
 import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from hnfn_auv.ident.kernels import RF_LIN, RF_SCALE, SF_LIN0
 
 __all__ = ["BackboneAdaptationSettings", "BackboneRLS", "IncrementOffset", "rls_update"]
 
@@ -191,7 +192,7 @@ class BackboneRLS:
             # y's training spread: the normalisation scale of its own fed-back regressor
             s_y = float(abs(model._RF[own[0], 1])) if own else 1.0
             # the input that drives it most: largest |lag-0 coefficient| × the input's spread
-            drive = [max((abs(model._RF[r, 2] * model._RF[r, 1]) for r in rows if model._RI[r, 2] == 0), default=0.0)
+            drive = [max((abs(model._RF[r, RF_LIN] * model._RF[r, RF_SCALE]) for r in rows if model._RI[r, 2] == 0), default=0.0)
                      for rows in rows_in]
             self.subs.append({"j": j, "o": o, "rows_in": rows_in, "own": own[0] if own else -1, "s_y": s_y,
                               "principal": int(np.argmax(drive))})
@@ -239,8 +240,8 @@ class BackboneRLS:
         """Start on a new (freshly loaded) identifier: the corrections start at zero."""
         self.online = online
         m = online.model
-        self._c0 = np.array([m._SF[sub["j"], 8] for sub in self.subs])
-        self._b0 = [[m._RF[r, 2].copy() for r in sub["rows_in"]] for sub in self.subs]
+        self._c0 = np.array([m._SF[sub["j"], SF_LIN0] for sub in self.subs])
+        self._b0 = [[m._RF[r, RF_LIN].copy() for r in sub["rows_in"]] for sub in self.subs]
         self._a0 = np.array([m._RF[sub["own"], 2] if sub["own"] >= 0 else 0.0 for sub in self.subs])
         self.reset_parameters()
 
@@ -266,10 +267,10 @@ class BackboneRLS:
         """Sub-model a's backbone coefficients = the identified ones corrected by θ (in place)."""
         m, sub = self.online.model, self.subs[a]
         th = self.theta[a] if th is None else th
-        m._SF[sub["j"], 8] = self._c0[a] + th[0] * sub["s_y"]
+        m._SF[sub["j"], SF_LIN0] = self._c0[a] + th[0] * sub["s_y"]
         for i, rows in enumerate(sub["rows_in"]):
             if rows.size:
-                m._RF[rows, 2] = self._b0[a][i] * (1.0 + th[1 + i])
+                m._RF[rows, RF_LIN] = self._b0[a][i] * (1.0 + th[1 + i])
         if sub["own"] >= 0:
             m._RF[sub["own"], 2] = self._a0[a] + th[-1]
 

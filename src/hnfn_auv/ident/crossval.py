@@ -89,6 +89,7 @@ import numpy as np
 
 from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve, fit_candidates)
+from hnfn_auv.ident.kernels import KIND_INPUT, RF_OFFSET, RF_SCALE, SF_U_HOLD, SF_X_CLIP
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
            "CV_ANT_PER_LAG", "CV_LAG_ONE_SE", "CV_SHRINK_BOUND", "admissible_errors", "training_order", "lowest_lag_within_one_se", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
@@ -241,20 +242,19 @@ def _first_hold(m, U, SI, RI, RF) -> int:
     input of ``U`` at its range (``kernels.sub_regressors``: an input among the HNFN's regressors
     beyond the range is held there), or ``len(U)`` if it never does. The inputs are measured, so
     this is known before the run; a small margin makes the step, if anything, early."""
-    from hnfn_auv.ident.kernels import KIND_INPUT
-
     SF, n = m._SF, U.shape[0]
     k_first = n
     for j in range(SI.shape[0]):
-        lim = SF[j, 7]
-        if not (lim > 0.0 and SF[j, 11] != 0.0):
+        lim = SF[j, SF_X_CLIP]
+        if not (lim > 0.0 and SF[j, SF_U_HOLD] != 0.0):
             continue
         ro, N = int(SI[j, 4]), int(SI[j, 7])
         for q in range(N):
             kind, idx, lag = (int(v) for v in RI[ro + q])
             if kind != KIND_INPUT:
                 continue
-            hi, lo = RF[ro + q, 0] + lim * RF[ro + q, 1], RF[ro + q, 0] - lim * RF[ro + q, 1]
+            c, sc = RF[ro + q, RF_OFFSET], RF[ro + q, RF_SCALE]
+            hi, lo = c + lim * sc, c - lim * sc
             tol = 1e-9 * (abs(hi) + abs(lo) + 1.0)
             if lag > 0 and not (lo + tol < 0.0 < hi - tol):  # the input history starts at 0
                 return 0
@@ -277,7 +277,7 @@ def _free_runs_with_held(m, mh, recs, n_initial):
     hold comes on average 40 % into a held block]"""
     Ps, Phs = [], []
     lay, lay_h = m._prediction_layout(), mh._prediction_layout()
-    same = (all(np.array_equal(a, b) for a, b in zip(lay, lay_h)) and np.array_equal(m._SF[:, :11], mh._SF[:, :11])
+    same = (all(np.array_equal(a, b) for a, b in zip(lay, lay_h)) and np.array_equal(m._SF[:, :SF_U_HOLD], mh._SF[:, :SF_U_HOLD])
             and all(np.array_equal(getattr(m, f), getattr(mh, f)) for f in ("_cf", "_sf", "_wf", "_aux_src"))
             and (m.dt, m.guarded, m.margin, m.pairs_only) == (mh.dt, mh.guarded, mh.margin, mh.pairs_only))
     for u, y, a in recs:

@@ -26,6 +26,7 @@ from hnfn_auv.ident.identifier import (LAG_RANGE, RESIDUAL_CANDIDATES, CoupledId
                                        select_lags)
 from hnfn_auv.ident.crossval import reference_arx, select_cv
 from hnfn_auv.ident.frols import product_pool
+from hnfn_auv.ident.kernels import RF_OFFSET, RF_SCALE
 from hnfn_auv.ident.logs import LogData, LogError, split_log
 from hnfn_auv.ident.metrics import (MODES, excitation_warnings, excursions, first_input_excursion, input_range_excursions,
                                     residual_correlations, rmse_per_channel, stuck_predictions)
@@ -332,7 +333,7 @@ def clip_bounds(model: CoupledIdentifier, lim: float | None = None) -> tuple[np.
         ro = int(model._SI[j, 4])
         for q, (kind, idx, lag) in enumerate(model._regs[j]):
             if kind == 1 and idx == o and lag == 0 and lim > 0:
-                off, sc = model._RF[ro + q, 0], model._RF[ro + q, 1]
+                off, sc = model._RF[ro + q, RF_OFFSET], model._RF[ro + q, RF_SCALE]
                 lo[o], hi[o] = off - lim * sc, off + lim * sc
     return lo, hi
 

@@ -1291,14 +1291,14 @@ def _zero_hnfn(X: np.ndarray, kw: Mapping):
 
 def _y_clipped(m: "CoupledIdentifier", j: int, ro: int, N: int, p: float, hy: np.ndarray) -> bool:
     """Whether the prediction guard (y_clip) holds sub-model j's prediction ``p`` at a bound."""
-    lim = float(m._SF[j, 9])
+    lim = float(m._SF[j, K.SF_Y_CLIP])
     o = int(m._SI[j, 0])
     if not lim > 0:
         return False
     for q in range(N):
         kind, idx, lag = (int(v) for v in m._RI[ro + q])
         if kind == K.KIND_OUTPUT and idx == o and lag == 0:
-            off, sc = m._RF[ro + q, 0], m._RF[ro + q, 1]
+            off, sc = m._RF[ro + q, K.RF_OFFSET], m._RF[ro + q, K.RF_SCALE]
             return bool(p >= off + lim * sc or p <= off - lim * sc)
     return False
 
@@ -1602,7 +1602,7 @@ class OnlineIdentifier:
         m = self.model
         parts = []
         for j, sm, N, R, ro, co, wo, nh in self._param_blocks():
-            parts += [m._SF[j, 8:9], m._RF[ro:ro + N, 2], m._wf[wo:wo + 4 * nh * R], m._cf[co:co + R * nh], m._sf[co:co + R * nh]]
+            parts += [m._SF[j, K.SF_LIN0:K.SF_LIN0 + 1], m._RF[ro:ro + N, K.RF_LIN], m._wf[wo:wo + 4 * nh * R], m._cf[co:co + R * nh], m._sf[co:co + R * nh]]
         return np.concatenate(parts)
 
     def set_parameter_vector(self, theta) -> None:
@@ -1614,8 +1614,8 @@ class OnlineIdentifier:
             raise ValueError(f"OnlineIdentifier.set_parameter_vector: expected {n} finite values, got {theta.shape}")
         o = 0
         for j, sm, N, R, ro, co, wo, nh in self._param_blocks():
-            m._SF[j, 8] = theta[o]
-            m._RF[ro:ro + N, 2] = theta[o + 1:o + 1 + N]
+            m._SF[j, K.SF_LIN0] = theta[o]
+            m._RF[ro:ro + N, K.RF_LIN] = theta[o + 1:o + 1 + N]
             o += 1 + N
             m._wf[wo:wo + 4 * nh * R] = theta[o:o + 4 * nh * R]
             o += 4 * nh * R
@@ -1654,7 +1654,7 @@ class OnlineIdentifier:
                 s = m._sf[co:co + R * nh].reshape(R, nh)
                 Wm = m._wf[wo:wo + 4 * nh * R].reshape(4 * nh, R)
                 gW, gc, gs = np.empty((4 * nh, R)), np.empty((R, nh)), np.empty((R, nh))
-                param_gradient_r(x, c, s, Wm, R, float(m._SF[j, 0]), float(m._SF[j, 1]), gW, gc, gs)
+                param_gradient_r(x, c, s, Wm, R, float(m._SF[j, K.SF_EPS]), float(m._SF[j, K.SF_FREQ]), gW, gc, gs)
                 d = np.empty(nh)  # how far each HNFN regressor lies beyond the clip (the kernels' own formula)
                 if K.edge_distance(m._SF, m._RF, j, ro, nh, xs, v, ins, d):
                     # the continued residual H(x_c) + d·∇H(x_c): its parameter gradient adds the
@@ -1662,12 +1662,12 @@ class OnlineIdentifier:
                     t = 1e-4 / float(np.max(np.abs(d)))
                     g2 = [(np.empty((4 * nh, R)), np.empty((R, nh)), np.empty((R, nh))) for _ in range(2)]
                     for sg, (a1, a2, a3) in zip((1.0, -1.0), g2):
-                        param_gradient_r(np.ascontiguousarray(x + sg * t * d), c, s, Wm, R, float(m._SF[j, 0]),
-                                         float(m._SF[j, 1]), a1, a2, a3)
+                        param_gradient_r(np.ascontiguousarray(x + sg * t * d), c, s, Wm, R, float(m._SF[j, K.SF_EPS]),
+                                         float(m._SF[j, K.SF_FREQ]), a1, a2, a3)
                     gW = gW + (g2[0][0] - g2[1][0]) / (2 * t)
                     gc = gc + (g2[0][1] - g2[1][1]) / (2 * t)
                     gs = gs + (g2[0][2] - g2[1][2]) / (2 * t)
-                ysc = float(m._SF[j, 3])
+                ysc = float(m._SF[j, K.SF_Y_SCALE])
                 Jp[out, o] = 1.0
                 Jp[out, o + 1:o + 1 + N] = v
                 q = o + 1 + N

@@ -69,10 +69,16 @@ from hnfn_auv.hnfn.kernels import _bp_update_ws, _input_gradient_ws, forward_cor
 # composition by other kernels but are not public API: :class:`hnfn_auv.ident.identifier.CoupledIdentifier`
 # is the named structure around them.
 __all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "KIND_UU_PRODUCT", "KIND_ABS_UU_PRODUCT",
-           "KIND_YU_PRODUCT", "KIND_TRIPLE", "KIND_AUX_FUNCTION", "SI_COLUMNS", "SF_COLUMNS"]
+           "KIND_YU_PRODUCT", "KIND_TRIPLE", "KIND_AUX_FUNCTION", "SI_COLUMNS", "SF_COLUMNS", "SF_EPS", "SF_FREQ",
+           "SF_Y_OFFSET", "SF_Y_SCALE", "SF_X_CLIP", "SF_LIN0", "SF_Y_CLIP", "SF_X_EXTRAP", "SF_U_HOLD", "RF_OFFSET", "RF_SCALE",
+           "RF_LIN"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
 SF_COLUMNS = 12  # columns of SF (layout above)
+# SF's and RF's columns by name, for the Python code that reads or adapts a packed model in place
+(SF_EPS, SF_FREQ, SF_Y_OFFSET, SF_Y_SCALE, SF_ETA_W, SF_ETA_C, SF_ETA_SIGMA, SF_X_CLIP, SF_LIN0, SF_Y_CLIP, SF_X_EXTRAP,
+ SF_U_HOLD) = range(SF_COLUMNS)
+RF_OFFSET, RF_SCALE, RF_LIN = 0, 1, 2
 
 KIND_INPUT = 0
 KIND_OUTPUT = 1

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from hnfn_auv.hnfn.kernels import _input_gradient_ws, forward_details_r, output_gradients_ws
-from hnfn_auv.ident.kernels import (KIND_PRODUCT, clip_prediction, edge_distance, product_output_derivative, sub_hnfn,
+from hnfn_auv.ident.kernels import (KIND_PRODUCT, RF_LIN, SF_LIN0, clip_prediction, edge_distance, product_output_derivative, sub_hnfn,
                                     sub_regressors)
 
 __all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_error", "train_schedule", "supports", "LM_ITERATIONS",
@@ -313,7 +313,7 @@ class _Problem:
             # Jacobian are zeroed, so the Levenberg–Marquardt step never moves them
             ro = int(model._SI[j, 4])
             self.frozen[j] = np.array([1 + q for q in range(N) if model._RI[ro + q, 0] >= KIND_PRODUCT
-                                       and model._RF[ro + q, 2] == 0.0], dtype=np.int64)
+                                       and model._RF[ro + q, RF_LIN] == 0.0], dtype=np.int64)
             off += int(self.npar[j])
         self.n_par = off
         tg = np.vstack([p[4] for p in self.plans]) if self.plans else np.zeros((0, model.n_outputs))
@@ -328,8 +328,8 @@ class _Problem:
         for j in self.subs:
             _, N, R, _, ro, co, wo, nh = m._SI[j]
             b = th[self.block(j)]
-            b[0] = m._SF[j, 8]
-            b[1:N + 1] = m._RF[ro:ro + N, 2]
+            b[0] = m._SF[j, SF_LIN0]
+            b[1:N + 1] = m._RF[ro:ro + N, RF_LIN]
             if not self.pure[j]:
                 b[N + 1:N + 1 + self.nw[j]] = m._wf[wo:wo + 4 * nh * R]
             if self.nant[j]:
@@ -343,8 +343,8 @@ class _Problem:
         for j in self.subs:
             _, N, R, _, ro, co, wo, nh = m._SI[j]
             b = th[self.block(j)]
-            m._SF[j, 8] = b[0]
-            m._RF[ro:ro + N, 2] = b[1:N + 1]
+            m._SF[j, SF_LIN0] = b[0]
+            m._RF[ro:ro + N, RF_LIN] = b[1:N + 1]
             if not self.pure[j]:
                 m._wf[wo:wo + 4 * nh * R] = b[N + 1:N + 1 + self.nw[j]]
             if self.nant[j]:
@@ -556,7 +556,7 @@ def _write_back(model) -> None:
     candidates is never changed in place)."""
     for j, sm in enumerate(model.submodels):
         _, N, R, _, ro, co, wo, nh = model._SI[j]
-        model.lin_[j] = np.concatenate([[model._SF[j, 8]], model._RF[ro:ro + N, 2]])
+        model.lin_[j] = np.concatenate([[model._SF[j, SF_LIN0]], model._RF[ro:ro + N, RF_LIN]])
         h = model.models_[j]
         h.weights_ = np.ascontiguousarray(model._wf[wo:wo + 4 * nh * R].reshape(4 * nh, R)).copy()
         if R * nh:
