@@ -1,6 +1,5 @@
 """Every lag gets its share of the cross-validation's training (``ident/crossval.py``:
-``training_order``, ``CV_ANT_PER_LAG``), and the opt-in 1-SE rule across lags
-(``lowest_lag_within_one_se``, ``CV_LAG_ONE_SE``, off by default)."""
+``training_order``, ``CV_ANT_PER_LAG``)."""
 
 from __future__ import annotations
 
@@ -34,24 +33,6 @@ def test_training_order_gives_every_lag_and_feed_its_share():
     # a budget of 8 trains lag 2's best candidate of every feed; ranking by score alone would train lag 3's only
     assert {k for k in order[:8] if k[0] == 2 and k[1] != (0,)} == {(2, (1,), False), (2, (2,), False), (2, (3,), False)}
     assert not any(k[0] == 2 and k[1] != (0,) for k in ranked[:8])
-
-
-def test_one_se_rule_across_lags():
-    lag = lambda k: k[0]  # noqa: E731
-    folds = {(3, "a"): [0.1005, 0.1394, 0.0620, 0.0807],  # N–P 2's lag-3 best and lag-2 best (estimation CV, 2026-12-16)
-             (2, "a"): [0.1484, 0.1012, 0.0985, 0.0497],
-             (2, "b"): [0.30, 0.30, 0.30, 0.30]}
-    ranked = sorted(folds, key=lambda k: np.mean(folds[k]))
-    assert ranked[0] == (3, "a")
-    # lag 3 wins two folds and loses two: within one standard error, the lower lag is taken
-    assert C.lowest_lag_within_one_se(ranked, (3, "a"), lag, folds.get) == (2, "a")
-    # lag 2's best refused by the stability guard: its next candidate is far off, lag 3 stays
-    assert C.lowest_lag_within_one_se(ranked, (3, "a"), lag, folds.get, lambda k: k != (2, "a")) == (3, "a")
-    # a higher lag better in every fold by more than the scatter is kept (N–P 4: lag 3 against lag 2)
-    clear = {(3, "a"): [0.1129, 0.1089, 0.0348, 0.0358], (2, "a"): [0.1626, 0.1553, 0.0884, 0.0733]}
-    assert C.lowest_lag_within_one_se(list(clear), (3, "a"), lag, clear.get) == (3, "a")
-    # nothing below the best's lag: the best
-    assert C.lowest_lag_within_one_se([(2, "a")], (2, "a"), lag, folds.get) == (2, "a")
 
 
 def test_antecedent_stages_reach_every_lag(monkeypatch):

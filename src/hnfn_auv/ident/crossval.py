@@ -92,7 +92,7 @@ from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, 
 from hnfn_auv.ident.kernels import KIND_INPUT, RF_OFFSET, RF_SCALE, SF_U_HOLD, SF_X_CLIP
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
-           "CV_ANT_PER_LAG", "CV_LAG_ONE_SE", "CV_SHRINK_BOUND", "admissible_errors", "training_order", "lowest_lag_within_one_se", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
+           "CV_ANT_PER_LAG", "CV_SHRINK_BOUND", "admissible_errors", "training_order", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
 
 CV_FOLDS = 4             # contiguous blocks of the estimation record [choice: with the default split the blocks are 25 % each, set 2 is one]
 CV_TRAIN_TOP = 3         # candidates (by CV score as fitted) that also compete after the short training [choice: speed budget]
@@ -312,15 +312,6 @@ def _extrap_copy(m, on: bool):
 # [choice: a compute budget, the same for every data set; a one-output record of a few thousand
 # samples trains every candidate, the 10 000-sample three-output speed log only a few]
 CV_TRAIN_BUDGET = 150_000
-# opt-in: the choice among lags by the 1-SE rule of the ARX orders (``lowest_lag_within_one_se``;
-# never on the six-sub-model identifier's explore path, which has its own 1-SE test against ARX).
-# [choice, 2026-12-16 (branch i9np4b), measured and not kept, not blind: motivated on N–P 2 (estimation
-# data: lag 3's best beat lag 2's by 0.0038 in CV, paired standard error 0.022, better in two folds and
-# worse in two), but once every lag gets its share of the training N–P 2's lowest CV score is lag 2's
-# anyway, and on Cascaded Tanks the rule took lag 3 (CV 0.190) over the lag-4 input-held form (CV 0.177,
-# better in three folds of four) and lost the ≤ 0.45 V goal on validation (0.4530 V against 0.4118 V);
-# docs/benchmarks.md, "N–P 4: every lag its share"]
-CV_LAG_ONE_SE = False
 CV_REFIT = True          # the model returned: the chosen structure refitted on the whole estimation record (sets 1 + 2) [choice: measured 2026-12-16, docs/benchmarks.md]
 CV_MIN_PIECE = 20        # a training piece or held block shorter than this (samples) is not used
 
@@ -461,17 +452,6 @@ def training_order(ranked: Sequence, first: Sequence, group: Callable, lag: Call
         for qs in queues:
             order += sorted((q[i] for q in qs if i < len(q)), key=score)
     return order
-
-
-def lowest_lag_within_one_se(ranked_ok: Sequence, best, lag: Callable, fold_scores: Callable, stable: Callable = lambda k: True):
-    """The 1-SE rule across lags (``CV_LAG_ONE_SE``): the best (first in ``ranked_ok``, stable)
-    candidate of the lowest lag below ``best``'s whose per-fold scores differ from ``best``'s by a
-    paired mean within one standard error (``_within_one_se``); else ``best``."""
-    for lower in sorted({lag(k) for k in ranked_ok if lag(k) < lag(best)}):
-        k = next((k for k in ranked_ok if lag(k) == lower and stable(k)), None)
-        if k is not None and k in _within_one_se({k: fold_scores(k), best: fold_scores(best)}):
-            return k
-    return best
 
 
 @dataclass
@@ -1002,9 +982,6 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
     # continued forms held to the stability guard
     ranked_ok = sorted(ok, key=lambda k: (rows[k][0], _is_continued(k[2]), _is_held(k[2]), _shrink_code(k[2]) != 0))
     b = next(k for k in ranked_ok if stable(k))
-    lowest_cv = b
-    if CV_LAG_ONE_SE and not explore:
-        b = lowest_lag_within_one_se(ranked_ok, b, lambda k: lag(k[0]), lambda k: rows[k][1], stable)
     ok = [k for k in ok if k not in unstable]
     chosen = b
     ref_k = (ref_key, zero, False)
@@ -1067,7 +1044,6 @@ def _select_cv(factory, U1, Y1, U2, Y2, lags, progress, folds, refit, products=N
         "rule": "blocked cross-validation", "mode": SELECTION_MODE, "tolerance": SELECTION_TOLERANCE, "folds": K,
         "fold_blocks": [{"train": f["train"], "held": f["held"]} for f in fl],
         "best": label(b), "chosen": label(chosen),
-        **({"lag_one_se": {"lowest_cv": label(lowest_cv), "taken": label(b)}} if b != lowest_cv else {}),
         "cv_score_best": rows[b][0], "cv_score_chosen": rows[chosen][0],
         "residual": {sm.output: (lab[i] if i else "none") + _TRAINED_LABEL[_base_kind(chosen[2])]
                      for sm, i in zip(model.submodels, combo)},
