@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from hnfn_auv.ident import crossval as C
 from hnfn_auv.ident.from_logs import backbone_identifier
@@ -77,3 +78,17 @@ def test_free_runs_with_held_equal_whole_runs_bit_for_bit():
         np.testing.assert_array_equal(p, m.predict(U_, Y_, None, "free_run", n_initial=4))
         np.testing.assert_array_equal(ph, mh.predict(U_, Y_, None, "free_run", n_initial=4))
         assert not np.array_equal(p[1:], ph[1:])  # the hold changed the held form's run
+
+
+def test_bad_worker_count_in_the_environment_is_a_one_line_error(monkeypatch):
+    from hnfn_auv.io import HnfnAuvError
+
+    monkeypatch.setattr(C, "CV_WORKERS", None)
+    for bad in ("two", "0", "-1", "1.5"):
+        monkeypatch.setenv("HNFN_AUV_CV_WORKERS", bad)
+        with pytest.raises(HnfnAuvError, match="HNFN_AUV_CV_WORKERS: expected a positive integer"):
+            with C._fold_pool(4):
+                pass
+    monkeypatch.setenv("HNFN_AUV_CV_WORKERS", " 1 ")
+    with C._fold_pool(4) as pool:
+        assert pool is None

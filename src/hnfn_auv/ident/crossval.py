@@ -508,10 +508,22 @@ def select_cv(factory: Callable, U1, Y1, U2, Y2, lags: Sequence = LAG_RANGE, pro
 CV_WORKERS: int | None = None
 
 
+def _env_workers() -> int | None:
+    """``HNFN_AUV_CV_WORKERS`` as a positive integer, None if unset or empty; anything else is a
+    one-line error naming the variable."""
+    raw = os.environ.get("HNFN_AUV_CV_WORKERS", "").strip()
+    if not raw:
+        return None
+    if not raw.isdigit() or int(raw) < 1:
+        from hnfn_auv.io import InputError
+        raise InputError(f"environment variable HNFN_AUV_CV_WORKERS: expected a positive integer, got {raw!r}")
+    return int(raw)
+
+
 @contextmanager
 def _fold_pool(k: int):
     """A thread pool of ``CV_WORKERS`` workers (at most ``k``), or None for one worker."""
-    n = CV_WORKERS if CV_WORKERS is not None else os.environ.get("HNFN_AUV_CV_WORKERS") or (
+    n = CV_WORKERS if CV_WORKERS is not None else _env_workers() or (
         len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
     n = max(1, min(int(n), int(k)))
     if n == 1:
