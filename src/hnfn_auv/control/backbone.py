@@ -62,6 +62,7 @@ from typing import Any, Literal
 import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
 from hnfn_auv.ident.kernels import RF_LIN, RF_SCALE, SF_LIN0
 
 __all__ = ["BackboneAdaptationSettings", "BackboneRLS", "IncrementOffset", "rls_update"]
@@ -190,7 +191,7 @@ class BackboneRLS:
             rows_in = [np.array([ro + q for q in range(N) if RI[q, 0] == 0 and RI[q, 1] == i], dtype=np.int64) for i in range(nu)]
             own = [ro + q for q in range(N) if RI[q, 0] == 1 and RI[q, 1] == o and RI[q, 2] == 0]
             # y's training spread: the normalisation scale of its own fed-back regressor
-            s_y = float(abs(model._RF[own[0], 1])) if own else 1.0
+            s_y = float(abs(model._RF[own[0], RF_SCALE])) if own else 1.0
             # the input that drives it most: largest |lag-0 coefficient| × the input's spread
             drive = [max((abs(model._RF[r, RF_LIN] * model._RF[r, RF_SCALE]) for r in rows if model._RI[r, 2] == 0), default=0.0)
                      for rows in rows_in]
@@ -242,7 +243,7 @@ class BackboneRLS:
         m = online.model
         self._c0 = np.array([m._SF[sub["j"], SF_LIN0] for sub in self.subs])
         self._b0 = [[m._RF[r, RF_LIN].copy() for r in sub["rows_in"]] for sub in self.subs]
-        self._a0 = np.array([m._RF[sub["own"], 2] if sub["own"] >= 0 else 0.0 for sub in self.subs])
+        self._a0 = np.array([m._RF[sub["own"], RF_LIN] if sub["own"] >= 0 else 0.0 for sub in self.subs])
         self.reset_parameters()
 
     def factors(self) -> dict[str, dict[str, float]]:
@@ -272,7 +273,7 @@ class BackboneRLS:
             if rows.size:
                 m._RF[rows, RF_LIN] = self._b0[a][i] * (1.0 + th[1 + i])
         if sub["own"] >= 0:
-            m._RF[sub["own"], 2] = self._a0[a] + th[-1]
+            m._RF[sub["own"], RF_LIN] = self._a0[a] + th[-1]
 
     def window_regressors(self, online, state, U, y0, a0) -> tuple[np.ndarray, np.ndarray]:
         """ŷ(k+m) of every output over a window (the rollout from ``state`` under ``U``, (m, nu))
@@ -373,7 +374,7 @@ class IncrementOffset:
             ro, N = int(model._SI[j, 4]), int(model._SI[j, 1])
             o = outs.index(sm.output)
             own = [ro + q for q in range(N) if model._RI[ro + q, 0] == 1 and model._RI[ro + q, 1] == o and model._RI[ro + q, 2] == 0]
-            s_y = float(abs(model._RF[own[0], 1])) if own else 1.0  # y's training spread (as BackboneRLS)
+            s_y = float(abs(model._RF[own[0], RF_SCALE])) if own else 1.0  # y's training spread (as BackboneRLS)
             o_list.append(o)
             bounds.append(s.offset_bound * s_y)
         self._o = np.array(o_list, dtype=np.int64)
