@@ -17,10 +17,12 @@ def _data(n=600, N=4, seed=0):
     return X, np.sin(2 * X[:, 0]) * X[:, 1] + 0.3 * X[:, 2] ** 2 + 0.01 * rng.standard_normal(n)
 
 
-def _same(a, b):
-    for k in ("centers_", "sigmas_", "weights_"):
+def _same(a, b, mse=True):
+    for k in ("centers_", "sigmas_", "weights_", "x_offset_", "x_scale_"):
         np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
-    assert a.ridge == b.ridge and a.best_train_mse_ == b.best_train_mse_
+    assert a.ridge == b.ridge and (a.y_offset_, a.y_scale_) == (b.y_offset_, b.y_scale_)
+    if mse:
+        assert a.best_train_mse_ == b.best_train_mse_
 
 
 def test_ridge_path_equals_fits_one_by_one():
@@ -49,4 +51,25 @@ def test_fit_candidates_equals_fits_one_by_one():
     cands = list(RESIDUAL_CANDIDATES) + [{"entropy_threshold": 0.1, "sigma_init": 0.4, "epochs": 1, "ridge": 1e-2}]
     got = fit_candidates(kw, cands, X, y)
     for m, c in zip(got, cands):
-        _same(m, HNFNRegressor(**{**kw, **c, "de": None}).fit(X, y))
+        # the least-squares candidates are fitted without their training MSE (``_fit_lsq_path``), the BP one by ``fit``
+        lsq = c["epochs"] == 0
+        _same(m, HNFNRegressor(**{**kw, **c, "de": None}).fit(X, y), mse=not lsq)
+        assert hasattr(m, "best_train_mse_") != lsq
+        np.testing.assert_array_equal(m.predict(X), HNFNRegressor(**{**kw, **c, "de": None}).fit(X, y).predict(X))
+
+
+def test_fit_lsq_path_equals_fit_then_ridge_path():
+    """The shared path (one consequent design for the fit and its ridge path, no training MSE) gives
+    the models of ``fit`` followed by ``ridge_path``, to the last digit, and leaves the training MSE unset."""
+    X, y = _data(400, 5, seed=2)
+    params = {"entropy_threshold": 0.1, "sigma_init": 0.3, "epochs": 0, "ridge": 1e-3, "max_rules": 6, "de": None, "random_state": 3}
+    ridges = [1e-2, 1e-1]
+    got = HNFNRegressor(**params)._fit_lsq_path(X, y, ridges)
+    base = HNFNRegressor(**params).fit(X, y)
+    want = [base] + base.ridge_path(X, y, ridges)
+    assert len(got) == 3 and got[0].n_rules_ > 1
+    for g, w in zip(got, want):
+        _same(g, w, mse=False)
+        assert not hasattr(g, "best_train_mse_")
+    with pytest.raises(ValueError, match="epochs 0"):
+        HNFNRegressor(**{**params, "epochs": 1})._fit_lsq_path(X, y, ridges)

@@ -645,13 +645,29 @@ class HNFNRegressor:
         self.best_train_mse_ = best
         return mse
 
-    def _lsq_consequents(self, Xn: np.ndarray, yn: np.ndarray) -> None:
+    def _structure(self, X: Any, y: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Stage 1's start (``fit``): the checked data, the scaling and the entropy structure on it;
+        returns (X, Xn, yn), X checked and the normalised training pairs."""
+        self._validate_params()
+        names = _feature_names(X)
+        X = check_array_2d(X, "X", min_samples=2)
+        y = check_target(y, X.shape[0])
+        self._init_state(X, y)
+        if names is not None:
+            self.feature_names_in_ = names
+        Xn, yn = self._xn(X), self._yn(y)
+        self._grow(Xn, yn, 1)
+        return X, Xn, yn
+
+    def _lsq_consequents(self, Xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
+        """The consequents by (ridge) least squares on the current rules; returns the consequent design."""
         A = np.empty((Xn.shape[0], self.weights_.size))
         K.consequent_design(Xn, self.centers_, self.sigmas_, float(self.eps), float(self.frequency), A)
         scale = basis_ridge_scale(Xn.shape[1], self.weights_.shape[1], float(self.nonlinear_ridge_factor))
         w = scaled_ridge_solve(A, yn, float(self.ridge), scale)
         if np.all(np.isfinite(w)):
             self.weights_ = np.ascontiguousarray(w.reshape(self.weights_.shape))
+        return A
 
     def ridge_path(self, X: Any, y: Any, ridges) -> list["HNFNRegressor"]:
         """This model fitted on (X, y) at each ridge of ``ridges``: the same models as
@@ -660,16 +676,45 @@ class HNFNRegressor:
         fitted on exactly (X, y) by least squares alone (``epochs`` 0, ``consequent_init`` "lsq",
         no DE); a case outside the shared primal solve (a basis-dependent ridge, more consequent
         terms than samples, a failed solve) is fitted from scratch."""
+        return self._ridge_path(X, y, ridges)
+
+    def _fit_lsq_path(self, X: Any, y: Any, ridges) -> list["HNFNRegressor"]:
+        """``[fit(X, y)] + ridge_path(X, y, ridges)`` for a model fitted by least squares alone
+        (``epochs`` 0, ``consequent_init`` "lsq", no DE): the same models to the last digit, but the
+        consequent design is computed once for the fit and the path, and no model's training MSE
+        (``best_train_mse_``, not set) is computed. For callers that fit many candidates and score
+        them on other data (the identifiers' residual candidates, ``ident.identifier.fit_candidates``)
+        [choice: speed, measured 2026-12-17 (docs/benchmarks.md, "identify faster, the same models"):
+        the training MSE's predictions and the repeated design were a tenth of ``hnfn-auv identify``'s
+        time on the speed log]."""
+        if int(self.epochs) != 0 or self.consequent_init != "lsq" or self.de is not None:
+            raise ValueError("_fit_lsq_path: only for a model fitted by least squares alone (epochs 0, consequent_init 'lsq', no DE)")
+        X, Xn, yn = self._structure(X, y)
+        A = self._lsq_consequents(Xn, yn)
+        self.train_mse_ = np.empty(0)  # (as ``fit``'s ``_bp_keep_best`` with no epochs, its MSE left out)
+        self.n_samples_seen_ = X.shape[0]
+        return [self] + (self._ridge_path(X, y, ridges, design=A, score=False) if len(ridges) else [])
+
+    def _ridge_path(self, X: Any, y: Any, ridges, design: np.ndarray | None = None, score: bool = True) -> list["HNFNRegressor"]:
+        """``ridge_path``; ``design``: this model's consequent design on (X, y) if already computed;
+        ``score=False``: the models' training MSE not computed (``best_train_mse_`` not set)."""
         self._check_fitted()
         if int(self.epochs) != 0 or self.consequent_init != "lsq":
             raise ValueError("ridge_path: only for a model fitted by least squares alone (epochs 0, consequent_init 'lsq')")
         X = check_array_2d(X, "X", min_samples=2)
         y = check_target(y, X.shape[0])
         params = self.get_params()
-        fresh = lambda r: HNFNRegressor(**{**params, "ridge": float(r)}).fit(X, y)  # noqa: E731
+
+        def fresh(r):
+            m = HNFNRegressor(**{**params, "ridge": float(r)})
+            return m.fit(X, y) if score else m._fit_lsq_path(X, y, [])[0]
+
         Xn, yn = self._xn(X), self._yn(y)
-        A = np.empty((Xn.shape[0], self.weights_.size))
-        K.consequent_design(Xn, self.centers_, self.sigmas_, float(self.eps), float(self.frequency), A)
+        if design is None:
+            A = np.empty((Xn.shape[0], self.weights_.size))
+            K.consequent_design(Xn, self.centers_, self.sigmas_, float(self.eps), float(self.frequency), A)
+        else:
+            A = design
         n, p = A.shape
         if basis_ridge_scale(Xn.shape[1], self.weights_.shape[1], float(self.nonlinear_ridge_factor)) is not None or p > n:
             return [fresh(r) for r in ridges]
@@ -687,7 +732,8 @@ class HNFNRegressor:
                 m = copy.deepcopy(self)
                 m.ridge = float(r)
                 m.weights_ = np.ascontiguousarray(w.reshape(self.weights_.shape))
-                m.best_train_mse_ = m._mse(Xn, yn)
+                if score:
+                    m.best_train_mse_ = m._mse(Xn, yn)
                 m.train_mse_ = np.empty(0)
                 out.append(m)
         return out
@@ -710,17 +756,9 @@ class HNFNRegressor:
         Like scikit-learn, a table with string column names (e.g. a pandas DataFrame) sets
         ``feature_names_in_``; ``predict`` then checks that it gets the same columns in the same order.
         """
-        self._validate_params()
-        names = _feature_names(X)
-        X = check_array_2d(X, "X", min_samples=2)
-        y = check_target(y, X.shape[0])
         if (X_de is None) != (y_de is None):
             raise ValueError("X_de and y_de: give both (the DE data set) or neither")
-        self._init_state(X, y)
-        if names is not None:
-            self.feature_names_in_ = names
-        Xn, yn = self._xn(X), self._yn(y)
-        self._grow(Xn, yn, 1)
+        X, Xn, yn = self._structure(X, y)
         if self.consequent_init == "lsq":
             self._lsq_consequents(Xn, yn)
         self.train_mse_ = self._bp_keep_best(Xn, yn, int(self.epochs))

@@ -1176,7 +1176,9 @@ def fit_candidates(kw: Mapping, candidates: Sequence[Mapping], X: np.ndarray, r:
     """The HNFN candidates ``candidates`` (each merged over ``kw``, DE off) fitted on (X, r), in
     order: the same models as fitting each on its own, but candidates that differ only in their
     ridge and are fitted by least squares alone share one structure and one Gram matrix
-    (``HNFNRegressor.ridge_path``)."""
+    (``HNFNRegressor.ridge_path``); those fitted by least squares alone are fitted without their
+    training MSE (``best_train_mse_`` is not set: the candidates are scored on other data) and with
+    one consequent design for the fit and its ridge path (``HNFNRegressor._fit_lsq_path``)."""
     from hnfn_auv.hnfn import HNFNRegressor
 
     params = [{**kw, **c, "de": None} for c in candidates]
@@ -1185,14 +1187,14 @@ def fit_candidates(kw: Mapping, candidates: Sequence[Mapping], X: np.ndarray, r:
     groups: dict = {}
     for i, m in enumerate(models):
         shared = m.epochs == 0 and m.consequent_init == "lsq"
-        key = repr(sorted((k, repr(v)) for k, v in m.get_params().items() if k != "ridge")) if shared else i
+        key = repr(sorted((k, repr(v)) for k, v in m.get_params().items() if k != "ridge")) if shared else (i,)
         groups.setdefault(key, []).append(i)
-    for idx in groups.values():
-        first = models[idx[0]].fit(X, r)
-        out[idx[0]] = first
-        if len(idx) > 1:
-            for i, m in zip(idx[1:], first.ridge_path(X, r, [models[i].ridge for i in idx[1:]])):
-                out[i] = m
+    for key, idx in groups.items():
+        if isinstance(key, tuple):  # (fitted by BP or DE: on its own)
+            out[idx[0]] = models[idx[0]].fit(X, r)
+            continue
+        for i, m in zip(idx, models[idx[0]]._fit_lsq_path(X, r, [models[i].ridge for i in idx[1:]])):
+            out[i] = m
     return out
 
 
