@@ -239,10 +239,11 @@ def _one_blas_thread():
             _BLAS_LIMITED.on = False
 
 
-def ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float) -> np.ndarray:
-    """argmin ||A w - b||^2 + ridge ||w||^2, in the primal or dual form (whichever is smaller)."""
+def ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float, gram: tuple | None = None) -> np.ndarray:
+    """argmin ||A w - b||^2 + ridge ||w||^2, in the primal or dual form (whichever is smaller);
+    ``gram``: ``_gram(A, b)`` if already computed (the primal form's products, not changed)."""
     with _one_blas_thread():
-        return _ridge_solve(A, b, ridge)
+        return _ridge_solve(A, b, ridge, gram)
 
 
 def basis_ridge_scale(n_inputs: int, n_rules: int, nonlinear_factor: float) -> np.ndarray | None:
@@ -262,10 +263,10 @@ def basis_ridge_scale(n_inputs: int, n_rules: int, nonlinear_factor: float) -> n
     return np.repeat(d, n_rules)
 
 
-def scaled_ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float, scale: np.ndarray | None) -> np.ndarray:
-    """``ridge_solve`` with a per-column penalty ridge * scale^2 (``scale=None``: uniform)."""
+def scaled_ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float, scale: np.ndarray | None, gram: tuple | None = None) -> np.ndarray:
+    """``ridge_solve`` with a per-column penalty ridge * scale^2 (``scale=None``: uniform; only then ``gram``)."""
     if scale is None:
-        return ridge_solve(A, b, ridge)
+        return ridge_solve(A, b, ridge, gram)
     return ridge_solve(A / scale, b, ridge) / scale
 
 
@@ -281,14 +282,20 @@ def _ridge_primal(G: np.ndarray, Atb: np.ndarray, lam: float) -> np.ndarray:
     return np.linalg.solve(G, Atb)
 
 
-def _ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float) -> np.ndarray:
+def _gram(A: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """The primal ridge solve's products of ``A`` and ``b``: (the ridge's unit, AᵀA, Aᵀb)."""
+    return _ridge_row_scale(A), A.T @ A, A.T @ b
+
+
+def _ridge_solve(A: np.ndarray, b: np.ndarray, ridge: float, gram: tuple | None = None) -> np.ndarray:
     n, p = A.shape
-    lam = ridge * _ridge_row_scale(A)
     if p <= n:
+        row, G, Atb = _gram(A, b) if gram is None else (gram[0], gram[1].copy(), gram[2])
         try:
-            return _ridge_primal(A.T @ A, A.T @ b, lam)
+            return _ridge_primal(G, Atb, ridge * row)
         except np.linalg.LinAlgError:
             return np.linalg.lstsq(A, b, rcond=None)[0]
+    lam = ridge * _ridge_row_scale(A)
     G = A @ A.T
     G[np.diag_indices_from(G)] += lam
     try:
@@ -659,15 +666,21 @@ class HNFNRegressor:
         self._grow(Xn, yn, 1)
         return X, Xn, yn
 
-    def _lsq_consequents(self, Xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
-        """The consequents by (ridge) least squares on the current rules; returns the consequent design."""
+    def _lsq_consequents(self, Xn: np.ndarray, yn: np.ndarray, share: bool = False) -> tuple | None:
+        """The consequents by (ridge) least squares on the current rules. ``share``: returns the
+        consequent design and, where the solve is the plain primal one, its products (``_gram``)
+        for ``_ridge_path`` (else None)."""
         A = np.empty((Xn.shape[0], self.weights_.size))
         K.consequent_design(Xn, self.centers_, self.sigmas_, float(self.eps), float(self.frequency), A)
         scale = basis_ridge_scale(Xn.shape[1], self.weights_.shape[1], float(self.nonlinear_ridge_factor))
-        w = scaled_ridge_solve(A, yn, float(self.ridge), scale)
+        gram = None
+        if share and scale is None and A.shape[1] <= A.shape[0]:
+            with _one_blas_thread():
+                gram = _gram(A, yn)
+        w = scaled_ridge_solve(A, yn, float(self.ridge), scale, gram)
         if np.all(np.isfinite(w)):
             self.weights_ = np.ascontiguousarray(w.reshape(self.weights_.shape))
-        return A
+        return (A, gram) if share else None
 
     def ridge_path(self, X: Any, y: Any, ridges) -> list["HNFNRegressor"]:
         """This model fitted on (X, y) at each ridge of ``ridges``: the same models as
@@ -690,13 +703,15 @@ class HNFNRegressor:
         if int(self.epochs) != 0 or self.consequent_init != "lsq" or self.de is not None:
             raise ValueError("_fit_lsq_path: only for a model fitted by least squares alone (epochs 0, consequent_init 'lsq', no DE)")
         X, Xn, yn = self._structure(X, y)
-        A = self._lsq_consequents(Xn, yn)
+        A, gram = self._lsq_consequents(Xn, yn, share=True)
         self.train_mse_ = np.empty(0)  # (as ``fit``'s ``_bp_keep_best`` with no epochs, its MSE left out)
         self.n_samples_seen_ = X.shape[0]
-        return [self] + (self._ridge_path(X, y, ridges, design=A, score=False) if len(ridges) else [])
+        return [self] + (self._ridge_path(X, y, ridges, design=A, gram=gram, score=False) if len(ridges) else [])
 
-    def _ridge_path(self, X: Any, y: Any, ridges, design: np.ndarray | None = None, score: bool = True) -> list["HNFNRegressor"]:
-        """``ridge_path``; ``design``: this model's consequent design on (X, y) if already computed;
+    def _ridge_path(self, X: Any, y: Any, ridges, design: np.ndarray | None = None, gram: tuple | None = None,
+                    score: bool = True) -> list["HNFNRegressor"]:
+        """``ridge_path``; ``design``: this model's consequent design on (X, y) if already computed, ``gram``
+        its products (``_gram``, on the normalised targets);
         ``score=False``: the models' training MSE not computed (``best_train_mse_`` not set)."""
         self._check_fitted()
         if int(self.epochs) != 0 or self.consequent_init != "lsq":
@@ -720,7 +735,7 @@ class HNFNRegressor:
             return [fresh(r) for r in ridges]
         out = []
         with _one_blas_thread():  # _ridge_solve's primal form, the Gram matrix and Aᵀy once
-            row, G0, Atb = _ridge_row_scale(A), A.T @ A, A.T @ yn
+            row, G0, Atb = _gram(A, yn) if gram is None else gram
             for r in ridges:
                 try:
                     w = _ridge_primal(G0.copy(), Atb, float(r) * row)

@@ -196,7 +196,7 @@ def _shrunk_copy(m, lin_ref: Sequence[np.ndarray], alphas: Sequence[float]):
     """A packed copy of identifier ``m`` shrunk toward the linear backbone ``lin_ref`` (per sub-model
     [intercept, coefficients], the same regressor layout): θ_j = θ_ref + α_j (θ_j − θ_ref), the
     residual HNFN of sub-model j scaled by α_j. α = 0 is the linear model, α = 1 is ``m``."""
-    c = copy.deepcopy(m)
+    c = _variant_copy(m)
     for j, a in enumerate(alphas):
         a = float(a)
         if a == 1.0:
@@ -228,9 +228,25 @@ def _is_held(trained) -> bool:
     return bool(trained) and _base_kind(trained) >= HELD
 
 
+def _variant_copy(m):
+    """A copy of the fitted identifier ``m`` for a variant of it that is only scored (continued,
+    inputs held, shrunk; never trained in place): its own lists of sub-model HNFNs (each a shallow
+    copy) and backbone coefficients (copied), the rest shared with ``m`` (the structure, read only:
+    names, regressor tables, candidate lists; the HNFNs' arrays, which nothing changes in place —
+    the simulation-error training replaces them, ``simerror._write_back``, and trains deep copies).
+    Every packed array is rebuilt by ``_pack``, so the variant predicts as a deep copy would, to the
+    last digit. [choice: speed, measured 2026-12-17 (docs/benchmarks.md, "identify faster, the same
+    models"): the deep copies of the variants were thousands per selection, Python work that holds
+    the GIL the folds' threads share]"""
+    c = copy.copy(m)
+    c.models_ = [copy.copy(h) for h in m.models_]
+    c.lin_ = None if m.lin_ is None else [np.array(v, dtype=float) for v in m.lin_]
+    return c
+
+
 def _packed_copy(m, **attrs):
-    """A packed copy of identifier ``m`` with ``attrs`` set (``x_extrap``, ``u_hold``)."""
-    c = copy.deepcopy(m)
+    """A packed copy of identifier ``m`` with ``attrs`` set (``x_extrap``, ``u_hold``; ``_variant_copy``)."""
+    c = _variant_copy(m)
     for k, v in attrs.items():
         setattr(c, k, v)
     c._pack()
