@@ -330,14 +330,27 @@ def bench_speed_identify(say, tmp: Path):
     csv = tmp / "speed_log.csv"
     pd.DataFrame({"time": np.arange(n) * 0.1, **{f"u{j}": U[:, j] for j in range(4)},
                   **{f"y{i}": Y[:, i] for i in range(3)}}).to_csv(csv, index=False)
+    # the command line of the package this interpreter imports (the baseline's with --baseline-src)
+    def identify(data, out):
+        return subprocess.run([sys.executable, "-m", "hnfn_auv.cli", "identify", "--data", str(data), "--time", "time", "--inputs", "u0,u1,u2,u3",
+                               "--outputs", "y0,y1,y2", "--out", str(out), "--force"], capture_output=True, text=True, timeout=1800)
+
+    # untimed warm-up on the first 1000 samples: numba's cache filled (the baseline's is a fresh
+    # folder), so that both packages are timed warm, as a user's second run [choice, 2026-12-17: the
+    # baseline was timed with its compilation, about 20 s, and the branch warm]
+    say("speed: warm-up (numba cache) on 1000 x 4 in x 3 out")
+    warm = tmp / "speed_warm.csv"
+    pd.read_csv(csv).iloc[:1000].to_csv(warm, index=False)
+    t0 = time.perf_counter()
+    rw = identify(warm, tmp / "speed_warm_out")
+    warm_s = time.perf_counter() - t0
     say("speed: hnfn-auv identify on 10 000 x 4 in x 3 out")
     t0 = time.perf_counter()
-    # the command line of the package this interpreter imports (the baseline's with --baseline-src)
-    r = subprocess.run([sys.executable, "-m", "hnfn_auv.cli", "identify", "--data", str(csv), "--time", "time", "--inputs", "u0,u1,u2,u3", "--outputs",
-                        "y0,y1,y2", "--out", str(tmp / "speed_out"), "--force"], capture_output=True, text=True, timeout=1800)
+    r = identify(csv, tmp / "speed_out")
     wall = time.perf_counter() - t0
     doc = json.loads((tmp / "speed_out" / "metrics.json").read_text()) if r.returncode == 0 else {}
-    return {"identify_cli_s": wall, "returncode": r.returncode, "error": r.stderr.strip()[-300:] if r.returncode else None,
+    return {"identify_cli_s": wall, "warmup_s": warm_s, "warmup_returncode": rw.returncode,
+            "returncode": r.returncode, "error": r.stderr.strip()[-300:] if r.returncode else None,
             "hnfn_fit_s": doc.get("timing_s", {}).get("hnfn_fit"),
             "free_run_ratio_hnfn_to_arx": doc.get("metrics", {}).get("free_run_ratio_hnfn_to_arx")}
 

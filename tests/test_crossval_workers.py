@@ -92,3 +92,36 @@ def test_bad_worker_count_in_the_environment_is_a_one_line_error(monkeypatch):
     monkeypatch.setenv("HNFN_AUV_CV_WORKERS", " 1 ")
     with C._fold_pool(4) as pool:
         assert pool is None
+
+
+def test_variant_copy_predicts_as_a_deep_copy_and_is_isolated_from_the_fold_model():
+    """The scored variants are light copies of a fold model (``crossval._variant_copy``): they predict
+    as a deep copy would, bit for bit, and later changes to the fold model (the next candidate's
+    options applied to it) leave them as they were."""
+    import copy
+
+    rng = np.random.default_rng(6)
+    u, y = _record(500, rng)
+    m = backbone_identifier(("u",), ("y",), 1.0, 2, hnfn={"max_rules": 3})
+    m.fit([u[:300]], [y[:300]])
+    opts = m.residual_options(m._records([u[:300]], [y[:300]], None))
+    m.models_[0] = opts[0][1]
+    m._pack()
+    recs = m._records([u[300:]], [y[300:]], None)
+    for attrs in ({"u_hold": True}, {"x_extrap": True}):
+        v = C._packed_copy(m, **attrs)
+        d = copy.deepcopy(m)
+        for k, val in attrs.items():
+            setattr(d, k, val)
+        d._pack()
+        zero = [np.zeros_like(m.lin_[0])]
+        s, sd = C._shrunk_copy(m, zero, [0.5]), C._shrunk_copy(copy.deepcopy(m), zero, [0.5])
+        want = [x.predict(*recs[0], "free_run", n_initial=4) for x in (d, sd)]
+        m.models_[0], m.lin_[0] = opts[0][2], m.lin_[0] + 0.1  # the fold model changed afterwards
+        m._pack()
+        for x, w in zip((v, s), want):
+            x._pack()  # (repacked from its own lists)
+            np.testing.assert_array_equal(x.predict(*recs[0], "free_run", n_initial=4), w)
+        assert not np.array_equal(m.predict(*recs[0], "free_run", n_initial=4), want[0])
+        m.models_[0], m.lin_[0] = opts[0][1], m.lin_[0] - 0.1
+        m._pack()

@@ -265,18 +265,21 @@ def _first_hold(m, U, SI, RI, RF) -> int:
         if not (lim > 0.0 and SF[j, SF_U_HOLD] != 0.0):
             continue
         ro, N = int(SI[j, 4]), int(SI[j, 7])
-        for q in range(N):
-            kind, idx, lag = (int(v) for v in RI[ro + q])
-            if kind != KIND_INPUT:
-                continue
-            c, sc = RF[ro + q, RF_OFFSET], RF[ro + q, RF_SCALE]
-            hi, lo = c + lim * sc, c - lim * sc
-            tol = 1e-9 * (abs(hi) + abs(lo) + 1.0)
-            if lag > 0 and not (lo + tol < 0.0 < hi - tol):  # the input history starts at 0
-                return 0
-            out = np.flatnonzero((U[:, idx] >= hi - tol) | (U[:, idx] <= lo + tol))
-            if out.size:
-                k_first = min(k_first, int(out[0]) + lag)  # U[k] is read at step k + lag
+        rows = RI[ro:ro + N]
+        inp = rows[:, 0] == KIND_INPUT  # (the sub-model's input regressors among the HNFN's, all at once)
+        if not inp.any():
+            continue
+        idx, lag = rows[inp, 1], rows[inp, 2]
+        c, sc = RF[ro:ro + N, RF_OFFSET][inp], RF[ro:ro + N, RF_SCALE][inp]
+        hi, lo = c + lim * sc, c - lim * sc
+        tol = 1e-9 * (np.abs(hi) + np.abs(lo) + 1.0)
+        if np.any((lag > 0) & ~((lo + tol < 0.0) & (0.0 < hi - tol))):  # the input history starts at 0
+            return 0
+        V = U[:, idx]
+        out = (V >= hi - tol) | (V <= lo + tol)
+        hit = out.any(axis=0)
+        if hit.any():
+            k_first = min(k_first, int(np.min(np.argmax(out, axis=0)[hit] + lag[hit])))  # U[k] is read at step k + lag
     return k_first
 
 
