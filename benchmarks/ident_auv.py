@@ -345,11 +345,16 @@ def bench_speed_identify(say, tmp: Path):
     rw = identify(warm, tmp / "speed_warm_out")
     warm_s = time.perf_counter() - t0
     say("speed: hnfn-auv identify on 10 000 x 4 in x 3 out")
+    import resource
+
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = identify(csv, tmp / "speed_out")
     wall = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # CPU time of the identify process (user + system, both cores): less sensitive to a shared machine's load than the wall time
+    cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     doc = json.loads((tmp / "speed_out" / "metrics.json").read_text()) if r.returncode == 0 else {}
-    return {"identify_cli_s": wall, "warmup_s": warm_s, "warmup_returncode": rw.returncode,
+    return {"identify_cli_s": wall, "identify_cpu_s": cpu, "warmup_s": warm_s, "warmup_returncode": rw.returncode,
             "returncode": r.returncode, "error": r.stderr.strip()[-300:] if r.returncode else None,
             "hnfn_fit_s": doc.get("timing_s", {}).get("hnfn_fit"),
             "free_run_ratio_hnfn_to_arx": doc.get("metrics", {}).get("free_run_ratio_hnfn_to_arx")}
