@@ -67,6 +67,37 @@ Logs of a basin no one here tuned on: KVLCC2 free-running model tests of SIMMAN 
   (the file prints time with 3 digits), then the same ``load_log`` onto the 0.5 s grid.
 * Everything else as above (``identify_log`` default, ARX with the CV-chosen orders, SysIdentPy);
   the validation records are scored only. Run once with main's code, once with the branch's.
+
+Two diagnostic rows: what the data can decide (protocols fixed 2026-12-17, 01:40 UTC, before their first run)
+------------------------------------------------------------------------------------------------------------
+Beside the goal table, never instead of it (the goal rows keep the splits above). Each is run once, blind.
+Everything not said here is as above (``identify_log`` default, ARX with the CV-chosen orders, SysIdentPy as
+``bench_log`` runs it, the same k0 and score).
+
+``--only kvlcc2-multi`` (JSON ``kvlcc2_multi``): the basin's other zig-zags added to the estimation.
+* Estimation (multi-experiment, three records, never joined; loaded as the blind check loads HSVA):
+  HSVA 10/10 P whole, HSVA 35/05 whole, and HSVA 20/10 P's first 80 % (the ``kvlcc2`` row's sets 1 + 2,
+  ``split_log(log, (0.6, 0.2, 0.2))``'s set 1 + set 2, as one contiguous slice); each record split 75/25 %
+  into set 1 / set 2 (``identify_log(est, validation=[val])``).
+* Validation: HSVA 20/10 P's last 20 %, the ``kvlcc2`` row's validation samples exactly (asserted: the same
+  length and first time stamp as that row's validation record).
+* Question: with more experiments of the same basin, does the default reach <= 0.9 x ARX on u, v, r of the
+  same validation samples? (The ``kvlcc2`` row's numbers beside it: run ``--only kvlcc2,kvlcc2-multi``.)
+
+``--only coverage`` (JSON ``coverage_glider``, ``coverage_kvlcc2``): single records, the validation block
+chosen by input coverage (``metrics.coverage_block``; it reads the inputs only, no output).
+* The record (glider dive; KVLCC2 20/10 P, loaded as their rows load them) cut into five contiguous blocks
+  of equal length (the last takes the rest). For each block, the number of its samples with any input
+  outside the range of the other four blocks' inputs, widened as ``free_run_within_estimation_range``
+  widens it (``metrics._estimation_range`` with ``INPUT_RANGE_MARGIN``). The block with the fewest such
+  samples is chosen; ties -> the latest block.
+* Validation = that block; estimation = the remaining blocks as contiguous records (one or two, never
+  joined across the gap), each split 75/25 % into set 1 / set 2 (``identify_log(est, validation=[block])``).
+  If the rule chooses block 5 (the issue's split), the row differs from the issue's only by the 75/25 split
+  of the estimation; it is reported all the same.
+* Question: when the validation lies in the estimation's regime, is the HNFN <= 0.9 x ARX on the glider's
+  w, pitch and KVLCC2's u, v, r? Reported: per output HNFN / ARX / SysIdentPy, the ratios, the chosen
+  block, every block's excursion count, the HNFN's ``free_run_within_estimation_range``.
 """
 
 from __future__ import annotations
