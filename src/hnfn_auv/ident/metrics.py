@@ -13,7 +13,7 @@ For the AUV the velocity channels are u, v, w in m/s and p, q, r reported in deg
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -33,6 +33,8 @@ __all__ = [
     "stuck_predictions",
     "excitation_warnings",
     "input_range_excursions",
+    "coverage_block",
+    "CoverageBlocks",
     "INPUT_RANGE_MARGIN",
 ]
 
@@ -262,8 +264,53 @@ def first_input_excursion(U_val: np.ndarray, U_est: np.ndarray, margin: float = 
     widened by ``margin`` × its span (the test of :func:`input_range_excursions`); ``len(U_val)`` if
     none leaves it. A free run scored before this sample is scored where the estimation data speaks:
     its every input so far lies within what the model was fitted on."""
+    rows = np.flatnonzero(_outside_estimation_range(U_val, U_est, margin))
+    return int(rows[0]) if rows.size else len(U_val)
+
+
+def _outside_estimation_range(U_val: np.ndarray, U_est: np.ndarray, margin: float) -> np.ndarray:
+    """Per validation sample: whether any input lies outside the estimation records' range widened
+    by ``margin`` × its span (:func:`_estimation_range`)."""
     U_val = np.asarray(U_val, dtype=float)
     _, _, lo_w, hi_w = _estimation_range(U_est, margin)
     out = (U_val < lo_w) | (U_val > hi_w)  # NaN compares False: a missing sample is not an excursion
-    rows = np.flatnonzero(out.any(axis=1))
-    return int(rows[0]) if rows.size else len(U_val)
+    return out.any(axis=1)
+
+
+class CoverageBlocks(NamedTuple):
+    """:func:`coverage_block`'s answer: the chosen block (0-based), each block's ``[start, stop)``
+    sample range and each block's count of samples outside the other blocks' input range."""
+
+    block: int
+    edges: list[tuple[int, int]]
+    excursions: list[int]
+
+
+def coverage_block(U: np.ndarray, n_blocks: int = 5, margin: float = INPUT_RANGE_MARGIN) -> CoverageBlocks:
+    """The contiguous block of a record whose inputs lie best inside the rest's: a validation
+    block in the estimation data's excitation, chosen from the inputs alone (no output is read).
+
+    The record's rows are cut into ``n_blocks`` contiguous blocks of ``len(U) // n_blocks`` samples
+    (the last takes the rest); for each block, the samples with any input outside the range of the
+    other blocks' inputs widened by ``margin`` × its span (the test of :func:`first_input_excursion`)
+    are counted; the block with the fewest is chosen, ties to the latest block (the usual place of a
+    validation part). [choice: counted, not the first excursion's time: a free run carries the error
+    of every excursion on, wherever it lies in the block]"""
+    U = np.asarray(U, dtype=float)
+    if U.ndim == 1:
+        U = U[:, None]
+    if U.ndim != 2:
+        raise ValueError(f"coverage_block: U must be samples x inputs, got shape {U.shape}")
+    if int(n_blocks) != n_blocks or n_blocks < 2:
+        raise ValueError(f"coverage_block: n_blocks must be an integer >= 2, got {n_blocks!r}")
+    n_blocks = int(n_blocks)
+    size = len(U) // n_blocks
+    if size < 1:
+        raise ValueError(f"coverage_block: {len(U)} samples cannot be cut into {n_blocks} blocks")
+    edges = [(b * size, (b + 1) * size if b < n_blocks - 1 else len(U)) for b in range(n_blocks)]
+    counts = []
+    for a, z in edges:
+        rest = np.vstack([U[:a], U[z:]])
+        counts.append(int(_outside_estimation_range(U[a:z], rest, margin).sum()))
+    best = min(counts)
+    return CoverageBlocks(block=max(b for b, c in enumerate(counts) if c == best), edges=edges, excursions=counts)
