@@ -276,6 +276,68 @@ KVLCC2_SCALE = 45.7  # the SIMMAN 2008 KVLCC2 models' scale factor (ship_data_kv
 MARIN_DT = 0.1353    # s, full scale: the MARIN files' sample time (their time column has 3 digits)
 
 
+KVLCC2_UNITS = {"u": "m/s", "v": "m/s", "r": "deg/s"}
+
+
+def _hsva(D: Path, z: str):
+    """An HSVA KVLCC2 zig-zag (``z`` e.g. "20_10_P"): rudder delta (deg) -> u, v (m/s), r (deg/s) on the 0.5 s grid."""
+    from hnfn_auv.ident.logs import load_log
+
+    names = "time,x0,y0,psi,u,v,r,p,delta,rev,thrust,torque".split(",")
+    return load_log(D / "kvlcc2_simman2008_free_running" / "hsva" / f"HSVA_CPMC_KVLCC2_Z_{z}.dat", "delta", "u,v,r", time="time",
+                    sep="whitespace", skip_rows=4, names=names, dt=0.5, units=KVLCC2_UNITS)
+
+
+def _glider(D: Path):
+    """The Slocum glider dive: batt_pos, pump_vol, mot_pwr -> w (outside ±3 m/s missing), pitch."""
+    from hnfn_auv.ident.logs import load_log
+
+    return load_log(D / "slocum_glider_kolumbo_2019/glider_data.csv", "batt_pos,pump_vol,mot_pwr", "w,pitch", time="time",
+                    limits={"w": (-3.0, 3.0)}, units={"w": "m/s", "pitch": "deg"})
+
+
+def _piece(lg, a: int, b: int):
+    """Samples [a, b) of a record, named so (a slice keeps the file's name otherwise)."""
+    from dataclasses import replace
+
+    return replace(lg.slice(a, b), source=f"{lg.source} [{a}:{b}]")
+
+
+def bench_kvlcc2_multi(D: Path, say):
+    """Row ``kvlcc2-multi`` (module docstring): HSVA 10/10 P, 35/05 and 20/10 P's first 80 % -> 20/10 P's last 20 %."""
+    from hnfn_auv.ident.from_logs import split_experiments
+
+    kv = _hsva(D, "20_10_P")
+    issue = split_experiments([kv], [], (0.6, 0.2, 0.2))  # the kvlcc2 row's split, as identify_log makes it
+    n_est = issue["set1"][0].n + issue["set2"][0].n
+    val, ref = _piece(kv, n_est, kv.n), issue["validation"][0]
+    if val.n != ref.n or val.t[0] != ref.t[0] or not np.array_equal(val.U, ref.U, equal_nan=True):
+        raise AssertionError(f"kvlcc2-multi: validation {val.n} samples from t = {val.t[0]} is not the kvlcc2 row's "
+                             f"({ref.n} from t = {ref.t[0]})")
+    est = [_hsva(D, "10_10_P"), _hsva(D, "35_05"), _piece(kv, 0, n_est)]
+    out = bench_log("KVLCC2 multi (HSVA 10/10, 35/05, 20/10 first 80 % -> 20/10 last 20 %)", est, say, validation=[val])
+    out["records"] = {"estimation": [{"source": lg.source, "n": lg.n} for lg in est],
+                      "validation": {"source": val.source, "n": val.n, "t0": float(val.t[0])}}
+    return out
+
+
+def bench_coverage(name: str, log, say):
+    """Row ``coverage`` (module docstring): validation = the block ``metrics.coverage_block`` chooses."""
+    from hnfn_auv.ident.metrics import coverage_block
+
+    cb = coverage_block(log.U, 5)
+    a, b = cb.edges[cb.block]
+    val = _piece(log, a, b)
+    est = [_piece(log, s, e) for s, e in ((0, a), (b, log.n)) if e > s]  # one or two records, never joined
+    say(f"{name} coverage: block {cb.block + 1} of 5 (excursions per block {cb.excursions})")
+    out = bench_log(f"{name} coverage (validation = block {cb.block + 1})", est, say, validation=[val])
+    out["coverage"] = {"chosen_block": cb.block + 1, "issue_split": cb.block == len(cb.edges) - 1,
+                       "blocks": [{"block": i + 1, "samples": [s, e], "t": [float(log.t[s]), float(log.t[e - 1])], "excursions": c}
+                                  for i, ((s, e), c) in enumerate(zip(cb.edges, cb.excursions))],
+                       "estimation": [{"source": lg.source, "n": lg.n} for lg in est]}
+    return out
+
+
 def bench_kvlcc2_blind(D: Path, say):
     """The blind multi-record check (module docstring): HSVA records -> MARIN records."""
     import pandas as pd
@@ -283,10 +345,8 @@ def bench_kvlcc2_blind(D: Path, say):
     from hnfn_auv.ident.logs import load_log
 
     kv = D / "kvlcc2_simman2008_free_running"
-    names = "time,x0,y0,psi,u,v,r,p,delta,rev,thrust,torque".split(",")
-    units = {"u": "m/s", "v": "m/s", "r": "deg/s"}
-    est = [load_log(kv / "hsva" / f"HSVA_CPMC_KVLCC2_Z_{z}.dat", "delta", "u,v,r", time="time", sep="whitespace", skip_rows=4,
-                    names=names, dt=0.5, units=units) for z in ("10_10_P", "20_10_P", "35_05")]
+    units = KVLCC2_UNITS
+    est = [_hsva(D, z) for z in ("10_10_P", "20_10_P", "35_05")]
     s = float(np.sqrt(KVLCC2_SCALE))
     val = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -477,7 +537,8 @@ def main(argv=None):
                     help="folder with the public data sets (default: $HNFN_AUV_DATA)")
     ap.add_argument("--skip-paper", action="store_true", help="do not time the whole identify_paper() run")
     ap.add_argument("--skip-speed", action="store_true", help="skip the speed measurements")
-    ap.add_argument("--only", help="comma-separated subset of: auv,glider,kvlcc2,kvlcc2-blind,tanks,silverbox,np1,np2,np3,np4")
+    ap.add_argument("--only", help="comma-separated subset of: auv,glider,kvlcc2,kvlcc2-blind,tanks,silverbox,np1,np2,np3,np4; "
+                    "the diagnostic rows kvlcc2-multi, coverage (only when named here)")
     ap.add_argument("--json", type=Path, help="write the raw numbers here")
     ap.add_argument("--baseline-src", type=Path, help="also time the speed part with the package in this source tree "
                     "(e.g. an export of main: git archive main | tar -x -C DIR), in the same run")
@@ -500,25 +561,24 @@ def main(argv=None):
     acc.DATA_DIR = D
     console = Console(stderr=True)
     say = lambda m: console.print(f"[dim]{m}[/]")  # noqa: E731
-    from hnfn_auv.ident.logs import load_log
-
     only = set(args.only.split(",")) if args.only else None
     want = lambda k: only is None or k in only  # noqa: E731
+    named = lambda k: only is not None and k in only  # noqa: E731  (the diagnostic rows run only when asked for)
     results = {"date": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()} cores, Python {sys.version.split()[0]}"}
     t_start = time.perf_counter()
     if want("auv"):
         results["auv"] = bench_auv(say)
     if want("glider"):
-        gl = load_log(D / "slocum_glider_kolumbo_2019/glider_data.csv", "batt_pos,pump_vol,mot_pwr", "w,pitch", time="time",
-                      limits={"w": (-3.0, 3.0)}, units={"w": "m/s", "pitch": "deg"})
-        results["glider"] = bench_log("glider", gl, say)
+        results["glider"] = bench_log("glider", _glider(D), say)
     if want("kvlcc2"):
-        names = "time,x0,y0,psi,u,v,r,p,delta,rev,thrust,torque".split(",")
-        kv = load_log(D / "kvlcc2_simman2008_free_running/hsva/HSVA_CPMC_KVLCC2_Z_20_10_P.dat", "delta", "u,v,r", time="time",
-                      sep="whitespace", skip_rows=4, names=names, dt=0.5, units={"u": "m/s", "v": "m/s", "r": "deg/s"})
-        results["kvlcc2"] = bench_log("KVLCC2", kv, say)
+        results["kvlcc2"] = bench_log("KVLCC2", _hsva(D, "20_10_P"), say)
     if want("kvlcc2-blind"):
         results["kvlcc2_blind"] = bench_kvlcc2_blind(D, say)
+    if named("kvlcc2-multi"):  # the diagnostic rows (module docstring), beside the goal table
+        results["kvlcc2_multi"] = bench_kvlcc2_multi(D, say)
+    if named("coverage"):
+        results["coverage_glider"] = bench_coverage("glider", _glider(D), say)
+        results["coverage_kvlcc2"] = bench_coverage("KVLCC2", _hsva(D, "20_10_P"), say)
     if want("tanks"):
         c = acc.tanks_case()
         results["tanks"] = bench_log("Cascaded Tanks", _logdata("tanks_estimation", c["u1"], c["y1"], 4.0, ["u"], ["y"]), say,
@@ -559,9 +619,19 @@ def main(argv=None):
 
         write_json(args.json, results)
     print(f"Run {results['date']}, {results['machine']}.\n")
-    for key in [k for k in ("auv", "glider", "kvlcc2", "kvlcc2_blind", "tanks", "silverbox", "np1", "np2", "np3", "np4") if k in results]:
+    for key in [k for k in ("auv", "glider", "kvlcc2", "kvlcc2_blind", "tanks", "silverbox", "np1", "np2", "np3", "np4",
+                            "kvlcc2_multi", "coverage_glider", "coverage_kvlcc2") if k in results]:
         print(f"**{key}** ({results[key]['units']}), validation, free-run RMSE\n")
         print(_md_table(results[key]) + "\n")
+        cov = results[key].get("coverage")
+        if cov:
+            print(f"- validation = block {cov['chosen_block']} of 5" + (" (the issue's split's block)" if cov["issue_split"] else "")
+                  + "; samples outside the other blocks' input range, per block: "
+                  + ", ".join(f"{b['block']}: {b['excursions']}" for b in cov["blocks"]))
+        if key == "kvlcc2_multi" and "kvlcc2" in results:  # the issue row's numbers on the same validation samples
+            h, a = results["kvlcc2"]["models"]["HNFN"]["rmse"], results["kvlcc2"]["models"]["ARX"]["rmse"]
+            print("- the kvlcc2 row (same validation samples, this run): HNFN / ARX "
+                  + ", ".join(f"{c} {h[c] / a[c]:.3f}" for c in results[key]["channels"]))
         for w in results[key].get("warnings", []):
             print(f"- warning: {w}")
         wr = results[key].get("free_run_within_estimation_range")
