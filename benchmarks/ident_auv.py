@@ -68,8 +68,9 @@ Logs of a basin no one here tuned on: KVLCC2 free-running model tests of SIMMAN 
 * Everything else as above (``identify_log`` default, ARX with the CV-chosen orders, SysIdentPy);
   the validation records are scored only. Run once with main's code, once with the branch's.
 
-Two diagnostic rows: what the data can decide (protocols fixed 2026-12-17, 01:40 UTC, before their first run)
-------------------------------------------------------------------------------------------------------------
+Two diagnostic rows: what the data can decide (protocols fixed 2026-12-17 before their first run)
+------------------------------------------------------------------------------------------------
+Fixed by the lead's task (2026-12-17, 01:30 UTC) and committed here (01:32 UTC) before either row ran.
 Beside the goal table, never instead of it (the goal rows keep the splits above). Each is run once, blind.
 Everything not said here is as above (``identify_log`` default, ARX with the CV-chosen orders, SysIdentPy as
 ``bench_log`` runs it, the same k0 and score).
