@@ -177,6 +177,12 @@ def rmse_cols(Y, P, names, scale=None, k0=0):
     return {n: rmse(Y[k0:, i] * scale.get(n, 1.0), P[k0:, i] * scale.get(n, 1.0)) for i, n in enumerate(names)}
 
 
+def _mean_error(Y, P, names):
+    """Per output the free run's mean error (prediction − measurement) over the scored samples: a level
+    error when its square is most of the RMSE's square, a spread when it is small."""
+    return {n: float(np.nanmean(P[:, i] - Y[:, i])) for i, n in enumerate(names)}
+
+
 def bench_auv(say):
     from hnfn_auv.ident.arx import ARXModel
     from hnfn_auv.ident.auv import arx_baseline, aux_of, fit_auv_identifier, simulate_auv_record
@@ -240,12 +246,14 @@ def bench_log(name, log, say, validation=None):
     arx2 = ARXModel.select([p.Y for p in res.sets["set1"]], [p.U for p in res.sets["set1"]],
                            [p.Y for p in res.sets["set2"]], [p.U for p in res.sets["set2"]])
     free = lambda f: np.vstack([f(p)[k0:] for p in PV])  # noqa: E731
+    PH = free(lambda p: res.model.predict(p.U, p.Y, None, "free_run", n_initial=k0))
+    PA = free(lambda p: res.arx.simulate(p.Y, p.U, "free_run", n_initial=k0))
     out = {
-        "HNFN": {"rmse": rmse_cols(Yv, free(lambda p: res.model.predict(p.U, p.Y, None, "free_run", n_initial=k0)), names),
+        "HNFN": {"rmse": rmse_cols(Yv, PH, names), "mean_error": _mean_error(Yv, PH, names),
                  "fit_s": res.timing_s["hnfn_fit"], "structure": {"lags": st["lags"], "residual": st["residual_candidate"],
                                                                   "chosen": st.get("selection", {}).get("chosen"),
                                                                   "simulation_training": st["simulation_training"]}},
-        "ARX": {"rmse": rmse_cols(Yv, free(lambda p: res.arx.simulate(p.Y, p.U, "free_run", n_initial=k0)), names),
+        "ARX": {"rmse": rmse_cols(Yv, PA, names), "mean_error": _mean_error(Yv, PA, names),
                 "fit_s": res.timing_s["arx_fit"], "orders": [res.arx.na, res.arx.nb]},
         "ARX (set-2 orders)": {"rmse": rmse_cols(Yv, free(lambda p: arx2.simulate(p.Y, p.U, "free_run", n_initial=k0)), names),
                                "fit_s": None, "orders": [arx2.na, arx2.nb]},
