@@ -908,7 +908,7 @@ class CoupledIdentifier:
         n_all = SI[:, 1]  # (the sub-models' regressors lie one after the other, as _pack lays them out)
         sub = np.repeat(np.arange(SI.shape[0]), n_all)
         q = np.arange(RI.shape[0]) - np.repeat(SI[:, 4], n_all)
-        drop = (q >= SI[sub, 7]) & (RI[:, 0] >= K.KIND_PRODUCT) & (RF[:, 2] == 0.0)
+        drop = (q >= SI[sub, 7]) & (RI[:, K.RI_KIND] >= K.KIND_PRODUCT) & (RF[:, K.RF_LIN] == 0.0)
         if not drop.any():
             return SI, RI, RF
         keep = ~drop

@@ -71,7 +71,7 @@ from hnfn_auv.hnfn.kernels import _bp_update_ws, _input_gradient_ws, forward_cor
 __all__ = ["KIND_INPUT", "KIND_OUTPUT", "KIND_AUX", "KIND_PRODUCT", "KIND_ABS_PRODUCT", "KIND_UU_PRODUCT", "KIND_ABS_UU_PRODUCT",
            "KIND_YU_PRODUCT", "KIND_TRIPLE", "KIND_AUX_FUNCTION", "SI_COLUMNS", "SF_COLUMNS", "SF_EPS", "SF_FREQ",
            "SF_Y_OFFSET", "SF_Y_SCALE", "SF_X_CLIP", "SF_LIN0", "SF_Y_CLIP", "SF_X_EXTRAP", "SF_U_HOLD", "RF_OFFSET", "RF_SCALE",
-           "RF_LIN"]
+           "RF_LIN", "RI_KIND", "RI_IDX", "RI_LAG"]
 
 SI_COLUMNS = 8  # columns of SI (layout above)
 SF_COLUMNS = 12  # columns of SF (layout above)
@@ -79,6 +79,7 @@ SF_COLUMNS = 12  # columns of SF (layout above)
 (SF_EPS, SF_FREQ, SF_Y_OFFSET, SF_Y_SCALE, SF_ETA_W, SF_ETA_C, SF_ETA_SIGMA, SF_X_CLIP, SF_LIN0, SF_Y_CLIP, SF_X_EXTRAP,
  SF_U_HOLD) = range(SF_COLUMNS)
 RF_OFFSET, RF_SCALE, RF_LIN = 0, 1, 2
+RI_KIND, RI_IDX, RI_LAG = 0, 1, 2  # RI's columns: the regressor's kind, its signal index, its lag (or 2nd factor)
 
 KIND_INPUT = 0
 KIND_OUTPUT = 1

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from hnfn_auv.hnfn.kernels import _input_gradient_ws, forward_details_r, output_gradients_ws
-from hnfn_auv.ident.kernels import (KIND_PRODUCT, RF_LIN, SF_LIN0, clip_prediction, edge_distance, product_output_derivative, sub_hnfn,
+from hnfn_auv.ident.kernels import (KIND_PRODUCT, RF_LIN, RI_KIND, SF_LIN0, clip_prediction, edge_distance, product_output_derivative, sub_hnfn,
                                     sub_regressors)
 
 __all__ = ["window_plan", "simulate_windows", "free_run", "train_simulation_error", "train_schedule", "supports", "LM_ITERATIONS",
@@ -312,7 +312,7 @@ class _Problem:
             # product terms the structure left out (coefficient 0) stay out: their columns of the
             # Jacobian are zeroed, so the Levenberg–Marquardt step never moves them
             ro = int(model._SI[j, 4])
-            self.frozen[j] = np.array([1 + q for q in range(N) if model._RI[ro + q, 0] >= KIND_PRODUCT
+            self.frozen[j] = np.array([1 + q for q in range(N) if model._RI[ro + q, RI_KIND] >= KIND_PRODUCT
                                        and model._RF[ro + q, RF_LIN] == 0.0], dtype=np.int64)
             off += int(self.npar[j])
         self.n_par = off
