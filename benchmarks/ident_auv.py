@@ -99,6 +99,11 @@ chosen by input coverage (``metrics.coverage_block``; it reads the inputs only, 
 * Question: when the validation lies in the estimation's regime, is the HNFN <= 0.9 x ARX on the glider's
   w, pitch and KVLCC2's u, v, r? Reported: per output HNFN / ARX / SysIdentPy, the ratios, the chosen
   block, every block's excursion count, the HNFN's ``free_run_within_estimation_range``.
+
+Both rows run only when named in ``--only`` (a run without ``--only`` is the goal table alone). Note added after
+the run (no change to the protocol): five equal blocks need not end where the 60/20/20 split does. On KVLCC2 20/10 P
+(381 samples) block 5 starts at sample 304 and the issue's validation at 305, so that row also has one more
+validation sample.
 """
 
 from __future__ import annotations
