@@ -89,7 +89,7 @@ import numpy as np
 
 from hnfn_auv.ident.identifier import (LAG_RANGE, LINEAR_RIDGE, RESIDUAL_FEEDS, SELECTION_LM_ITERATIONS, SELECTION_MODE, SELECTION_ROWS,
                                        SELECTION_TOLERANCE, _pooled, _ridge_solve, fit_candidates)
-from hnfn_auv.ident.kernels import KIND_INPUT, RF_OFFSET, RF_SCALE, SF_U_HOLD, SF_X_CLIP
+from hnfn_auv.ident.kernels import KIND_INPUT, RF_OFFSET, RF_SCALE, RI_IDX, RI_KIND, RI_LAG, SF_U_HOLD, SF_X_CLIP
 
 __all__ = ["CV_FOLDS", "CV_TRAIN_TOP", "CV_WINDOWS", "CV_TRAIN_BUDGET", "CV_MIN_PIECE", "CV_REFIT", "CV_PRODUCT_TRAIN_TOP",
            "CV_ANT_PER_LAG", "CV_SHRINK_BOUND", "admissible_errors", "training_order", "blocked_folds", "select_cv", "reference_arx", "vetoes"]
@@ -266,10 +266,10 @@ def _first_hold(m, U, SI, RI, RF) -> int:
             continue
         ro, N = int(SI[j, 4]), int(SI[j, 7])
         rows = RI[ro:ro + N]
-        inp = rows[:, 0] == KIND_INPUT  # (the sub-model's input regressors among the HNFN's, all at once)
+        inp = rows[:, RI_KIND] == KIND_INPUT  # (the sub-model's input regressors among the HNFN's, all at once)
         if not inp.any():
             continue
-        idx, lag = rows[inp, 1], rows[inp, 2]
+        idx, lag = rows[inp, RI_IDX], rows[inp, RI_LAG]
         c, sc = RF[ro:ro + N, RF_OFFSET][inp], RF[ro:ro + N, RF_SCALE][inp]
         hi, lo = c + lim * sc, c - lim * sc
         tol = 1e-9 * (np.abs(hi) + np.abs(lo) + 1.0)
