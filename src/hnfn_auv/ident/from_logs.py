@@ -127,6 +127,18 @@ def backbone_identifier(input_names, output_names, dt: float, lags: int, hnfn: M
                              x_clip=BACKBONE_X_CLIP)
 
 
+def log_products(input_names, output_names) -> tuple[str, ...]:
+    """The product pool of :func:`identify_log`'s default backbones (``frols.product_pool``): the
+    outputs' terms (products of two and of three outputs, |y|y) and the inputs' degree-2 terms
+    (every product of two inputs at lag 0, squares included, and |u|u of each), not output × input.
+    [choice: effects even in an input — a ship's speed loss X_δδ δ² (Abkowitz 1964; Fossen 2021,
+    §6.8), a thruster's |n|n, a pump's |q|q — are what a linear model can only lump into its
+    offset; output × input products were measured losing (glider w, docs/benchmarks.md "Glider:
+    output × input products"). The same pool for every data set; forward selection and the CV
+    choose from it per sub-model.]"""
+    return product_pool(output_names, input_names, input_products="even")
+
+
 def _as_logs(x) -> list[LogData]:
     if x is None:
         return []
@@ -217,12 +229,7 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
         if physics:  # the opt-in product family keeps the single hold-out of data set 2
             model, tried = select_lags(make, U1, Y1, None, U2, Y2, None, LAG_RANGE, say)
         else:  # the default: blocked cross-validation over the estimation records
-            # [choice: the outputs' terms and the inputs' degree-2 terms (every product of two inputs,
-            # squares included, and |u|u of each), not output × input. Effects even in an input (a
-            # ship's speed loss X_δδ δ², a thruster's |n|n, a pump's |q|q) are what a linear model can
-            # only lump into its offset; output × input products were measured losing (glider w,
-            # docs/benchmarks.md "Glider: output × input products"). Same pool for every data set.]
-            pool = product_pool(ref.output_names, ref.input_names, input_products="even")
+            pool = log_products(ref.input_names, ref.output_names)
             with_products = lambda n: backbone_identifier(ref.input_names, ref.output_names, ref.dt, n, hnfn, products=pool)  # noqa: E731
             model, tried = select_cv(make, U1, Y1, U2, Y2, LAG_RANGE, say, products=with_products)
         struct_info = {"family": "linear backbone + HNFN residual", "lags": model.max_lag + 1,
