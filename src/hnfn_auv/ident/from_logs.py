@@ -129,14 +129,16 @@ def backbone_identifier(input_names, output_names, dt: float, lags: int, hnfn: M
 
 def log_products(input_names, output_names) -> tuple[str, ...]:
     """The product pool of :func:`identify_log`'s default backbones (``frols.product_pool``): the
-    outputs' terms (products of two and of three outputs, |y|y) and the inputs' degree-2 terms
-    (every product of two inputs at lag 0, squares included, and |u|u of each), not output × input.
-    [choice: effects even in an input — a ship's speed loss X_δδ δ² (Abkowitz 1964; Fossen 2021,
-    §6.8), a thruster's |n|n, a pump's |q|q — are what a linear model can only lump into its
-    offset; output × input products were measured losing (glider w, docs/benchmarks.md "Glider:
-    output × input products"). The same pool for every data set; forward selection and the CV
-    choose from it per sub-model.]"""
-    return product_pool(output_names, input_names, input_products="even")
+    outputs' terms (products of two and of three outputs, |y|y) and each input's own square u·u and
+    |u|u at lag 0; no product of two different inputs, no output × input.
+    [choice (fixed 2026-12-17 02:25 UTC, after the validation numbers of the variant with every
+    product of two inputs, so not blind): effects even in an input — a ship's speed loss X_δδ δ²
+    (Abkowitz 1964; Fossen 2021, §6.8), a thruster's |n|n, a pump's |q|q — are what a linear model
+    can only lump into its offset; a product of two different inputs is not such an effect, and
+    output × input products were measured losing (glider w, docs/benchmarks.md "Glider: output ×
+    input products"). The same pool for every data set; forward selection and the CV choose from
+    it per sub-model.]"""
+    return product_pool(output_names, input_names, input_products="squares")
 
 
 def _as_logs(x) -> list[LogData]:
