@@ -48,10 +48,6 @@ def test_forward_select_on_linear_data_takes_nothing_of_weight():
 def test_product_pool_names_every_pair_square_and_abs_term():
     assert product_pool(["u", "v"])[:5] == ("u*u", "u*v", "v*v", "|u|*u", "|v|*v")
     assert product_pool(["y"], ["d"]) == ("y*y", "|y|*y", "y*y*y", "d*d", "|d|*d", "y*d")
-    # the log identifier's pool: each input's own square and |u|u, no d·e, no output × input
-    assert product_pool(["y"], ["d", "e"], input_products="squares") == ("y*y", "|y|*y", "y*y*y", "d*d", "e*e", "|d|*d", "|e|*e")
-    with pytest.raises(ValueError, match="input_products"):
-        product_pool(["y"], ["d"], input_products="even")
 
 
 def test_input_products_predict_as_their_regression_data_and_give_the_exact_sensitivity():
@@ -166,30 +162,3 @@ def test_product_options_start_from_arx_and_add_terms_in_order():
         # a larger ridge shrinks the product coefficients
         c = [np.abs(opts[j][1 + r][1][1:][prod]).sum() for r in range(nr)]
         assert c[0] > c[-1]
-
-
-def test_the_default_pool_takes_the_square_of_an_input():
-    # y(k+1) = 0.8 y + 0.3 u² + noise: an effect even in the input (a ship's speed loss X_δδ δ²),
-    # which a linear ARX can only lump into its offset. identify_log's pool has u·u and |u|u, no y·u
-    # and no product of two different inputs
-    from hnfn_auv.ident.crossval import reference_arx
-    from hnfn_auv.ident.from_logs import log_products
-
-    pool = log_products(("u",), ("y",))
-    assert "u*u" in pool and "|u|*u" in pool and "y*u" not in pool
-    assert log_products(("u", "w"), ("y",))[3:] == ("u*u", "w*w", "|u|*u", "|w|*w")
-    u, y = _siso(600, 11, lambda y, u: 0.8 * y + 0.3 * u**2)
-    U, Y = u[:, None], y[:, None]
-    make = lambda n: _no_residual(backbone_identifier(("u",), ("y",), 0.1, n))  # noqa: E731
-    prod = lambda n: _no_residual(backbone_identifier(("u",), ("y",), 0.1, n, products=pool))  # noqa: E731
-    model, _ = select_cv(make, [U[:450]], [Y[:450]], [U[450:]], [Y[450:]], lags=(1, 2), products=prod)
-    assert "u*u" in model.selection_["products"]["y"]
-    coef = dict(zip(model.submodels[0].regressors, model.lin_[0][1:]))
-    assert coef["u*u"] == pytest.approx(0.3, abs=0.05)
-    # on a fresh record the free run is ≤ 0.5 × the free run of the ARX the same CV chose
-    arx = reference_arx(model, [Y], [U], [Y[:450]], [U[:450]])
-    uf, yf = _siso(400, 12, lambda y, u: 0.8 * y + 0.3 * u**2)
-    k0 = 4
-    e_h = np.sqrt(np.mean((model.predict(uf[:, None], yf[:, None], None, "free_run", n_initial=k0)[k0:, 0] - yf[k0:]) ** 2))
-    e_a = np.sqrt(np.mean((arx.simulate(yf[:, None], uf[:, None], "free_run", n_initial=k0)[k0:, 0] - yf[k0:]) ** 2))
-    assert e_h <= 0.5 * e_a, (e_h, e_a)

@@ -75,21 +75,16 @@ def forward_select(forced: np.ndarray, candidates: np.ndarray, y: np.ndarray, ma
     return chosen, errs
 
 
-def product_pool(outputs, inputs=(), input_products: str = "all") -> tuple[str, ...]:
+def product_pool(outputs, inputs=()) -> tuple[str, ...]:
     """The candidate nonlinear terms of the log identifier's backbone, all at lag 0: every product
     of two fed-back outputs, squares included (``"u*r"``, ``"v*v"``: Coriolis / centripetal and
     second-order terms), |y|y of each (``"|u|*u"``: quadratic damping), every product of three
-    outputs, cubes included (``"y*y*y"``: a cubic restoring force, ``"u*u*r"``), then the inputs'
-    terms. With ``input_products="all"``: the same degree-2 terms of the inputs (``"delta*delta"``,
-    ``"delta*n"``, ``"|delta|*delta"``) and every output times every input (``"u*delta"``). With
-    ``input_products="squares"``: each input's own square and |u|u only (``"delta*delta"``,
-    ``"|delta|*delta"``), no product of two different inputs and no output × input. Forward
-    selection picks from the pool per sub-model.
+    outputs, cubes included (``"y*y*y"``: a cubic restoring force, ``"u*u*r"``), the same degree-2
+    terms of the inputs (``"delta*delta"``, ``"|delta|*delta"``) and every output times every input
+    (``"u*delta"``). The same pool for every data set; forward selection picks from it per sub-model.
     [choice: degree 3 of the outputs only — C(n+2, 3) terms, 10 for three outputs — and at lag 0
     only: the cube of the current output is the restoring term of a hardening spring discretised;
     lagged copies would multiply the pool by the lag]"""
-    if input_products not in ("all", "squares"):
-        raise ValueError(f"product_pool: input_products must be 'all' or 'squares', got {input_products!r}")
     from itertools import combinations_with_replacement
 
     def sq(names):
@@ -97,6 +92,4 @@ def product_pool(outputs, inputs=(), input_products: str = "all") -> tuple[str, 
         return tuple(f"{a}*{b}" for i, a in enumerate(names) for b in names[i:]) + tuple(f"|{a}|*{a}" for a in names)
 
     cubes = tuple("*".join(c) for c in combinations_with_replacement(list(outputs), 3))
-    if input_products == "squares":
-        return sq(outputs) + cubes + tuple(f"{u}*{u}" for u in inputs) + tuple(f"|{u}|*{u}" for u in inputs)
     return sq(outputs) + cubes + sq(inputs) + tuple(f"{y}*{u}" for y in outputs for u in inputs)

@@ -127,20 +127,6 @@ def backbone_identifier(input_names, output_names, dt: float, lags: int, hnfn: M
                              x_clip=BACKBONE_X_CLIP)
 
 
-def log_products(input_names, output_names) -> tuple[str, ...]:
-    """The product pool of :func:`identify_log`'s default backbones (``frols.product_pool``): the
-    outputs' terms (products of two and of three outputs, |y|y) and each input's own square u·u and
-    |u|u at lag 0; no product of two different inputs, no output × input.
-    [choice (fixed 2026-12-17 02:25 UTC, after the validation numbers of the variant with every
-    product of two inputs, so not blind): effects even in an input — a ship's speed loss X_δδ δ²
-    (Abkowitz 1964; Fossen 2021, §6.8), a thruster's |n|n, a pump's |q|q — are what a linear model
-    can only lump into its offset; a product of two different inputs is not such an effect, and
-    output × input products were measured losing (glider w, docs/benchmarks.md "Glider: output ×
-    input products"). The same pool for every data set; forward selection and the CV choose from
-    it per sub-model.]"""
-    return product_pool(output_names, input_names, input_products="squares")
-
-
 def _as_logs(x) -> list[LogData]:
     if x is None:
         return []
@@ -231,7 +217,7 @@ def identify_log(log, *, validation=None, split: Sequence[float] = (0.6, 0.2, 0.
         if physics:  # the opt-in product family keeps the single hold-out of data set 2
             model, tried = select_lags(make, U1, Y1, None, U2, Y2, None, LAG_RANGE, say)
         else:  # the default: blocked cross-validation over the estimation records
-            pool = log_products(ref.input_names, ref.output_names)
+            pool = product_pool(ref.output_names)  # products of the outputs only: with the inputs see docs/identification.md
             with_products = lambda n: backbone_identifier(ref.input_names, ref.output_names, ref.dt, n, hnfn, products=pool)  # noqa: E731
             model, tried = select_cv(make, U1, Y1, U2, Y2, LAG_RANGE, say, products=with_products)
         struct_info = {"family": "linear backbone + HNFN residual", "lags": model.max_lag + 1,
