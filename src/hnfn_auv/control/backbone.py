@@ -63,7 +63,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from hnfn_auv.ident.kernels import KIND_INPUT, KIND_OUTPUT, RF_LIN, RF_SCALE, RI_IDX, RI_KIND, RI_LAG, SF_LIN0
+from hnfn_auv.ident.kernels import KIND_INPUT, RF_LIN, RF_SCALE, RI_IDX, RI_KIND, RI_LAG, SF_LIN0
 
 __all__ = ["BackboneAdaptationSettings", "BackboneRLS", "IncrementOffset", "rls_update"]
 
@@ -189,13 +189,13 @@ class BackboneRLS:
             RI = model._RI[ro:ro + N]
             o = outs.index(sm.output)
             rows_in = [np.array([ro + q for q in range(N) if RI[q, RI_KIND] == KIND_INPUT and RI[q, RI_IDX] == i], dtype=np.int64) for i in range(nu)]
-            own = [ro + q for q in range(N) if RI[q, RI_KIND] == KIND_OUTPUT and RI[q, RI_IDX] == o and RI[q, RI_LAG] == 0]
+            own = model._own_row(j)
             # y's training spread: the normalisation scale of its own fed-back regressor
-            s_y = float(abs(model._RF[own[0], RF_SCALE])) if own else 1.0
+            s_y = float(abs(model._RF[own, RF_SCALE])) if own >= 0 else 1.0
             # the input that drives it most: largest |lag-0 coefficient| × the input's spread
             drive = [max((abs(model._RF[r, RF_LIN] * model._RF[r, RF_SCALE]) for r in rows if model._RI[r, RI_LAG] == 0), default=0.0)
                      for rows in rows_in]
-            self.subs.append({"j": j, "o": o, "rows_in": rows_in, "own": own[0] if own else -1, "s_y": s_y,
+            self.subs.append({"j": j, "o": o, "rows_in": rows_in, "own": own, "s_y": s_y,
                               "principal": int(np.argmax(drive))})
         self.n_sub = len(self.subs)
         self._outs = np.array([sub["o"] for sub in self.subs], dtype=np.int64)
@@ -371,11 +371,8 @@ class IncrementOffset:
         for j, sm in enumerate(model.submodels):
             if sm.output not in s.offset_outputs:
                 continue
-            ro, N = int(model._SI[j, 4]), int(model._SI[j, 1])
-            o = outs.index(sm.output)
-            own = [ro + q for q in range(N) if model._RI[ro + q, RI_KIND] == KIND_OUTPUT and model._RI[ro + q, RI_IDX] == o
-                   and model._RI[ro + q, RI_LAG] == 0]
-            s_y = float(abs(model._RF[own[0], RF_SCALE])) if own else 1.0  # y's training spread (as BackboneRLS)
+            o, own = outs.index(sm.output), model._own_row(j)
+            s_y = float(abs(model._RF[own, RF_SCALE])) if own >= 0 else 1.0  # y's training spread (as BackboneRLS)
             o_list.append(o)
             bounds.append(s.offset_bound * s_y)
         self._o = np.array(o_list, dtype=np.int64)

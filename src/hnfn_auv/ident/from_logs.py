@@ -329,12 +329,10 @@ def clip_bounds(model: CoupledIdentifier, lim: float | None = None) -> tuple[np.
     hi = np.full(model.n_outputs, np.inf)
     lim = model.y_clip if lim is None else float(lim)
     for j, sm in enumerate(model.submodels):
-        o = model.output_names.index(sm.output)
-        ro = int(model._SI[j, 4])
-        for q, (kind, idx, lag) in enumerate(model._regs[j]):
-            if kind == 1 and idx == o and lag == 0 and lim > 0:
-                off, sc = model._RF[ro + q, RF_OFFSET], model._RF[ro + q, RF_SCALE]
-                lo[o], hi[o] = off - lim * sc, off + lim * sc
+        o, r = model.output_names.index(sm.output), model._own_row(j)
+        if r >= 0 and lim > 0:
+            off, sc = model._RF[r, RF_OFFSET], model._RF[r, RF_SCALE]
+            lo[o], hi[o] = off - lim * sc, off + lim * sc
     return lo, hi
 
 

@@ -891,6 +891,15 @@ class CoupledIdentifier:
                              st["hy"], st["hm"], st["hu"], st["aux"], st["xprev"], st["base"], st["bmeas"], st["pred"], st["sens"],
                              U, Yfb, Ylearn, Afb, bool(adapt), self.guarded, self.margin, Yhat, int(k_start), self.pairs_only)
 
+    def _own_row(self, j: int) -> int:
+        """The packed row (of ``_RI`` / ``_RF``) of sub-model j's own output at lag 0, ỹ_o(k): the
+        regressor whose normalisation the prediction guard and the adaptation's scales refer to; −1 if
+        the sub-model does not feed back its own output."""
+        ro, N, o = int(self._SI[j, 4]), int(self._SI[j, 1]), int(self._SI[j, 0])
+        RI = self._RI[ro:ro + N]
+        hit = np.flatnonzero((RI[:, K.RI_KIND] == K.KIND_OUTPUT) & (RI[:, K.RI_IDX] == o) & (RI[:, K.RI_LAG] == 0))
+        return int(ro + hit[0]) if hit.size else -1
+
     def _prediction_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(SI, RI, RF)`` for a prediction run (``_run``): the packed layout without the
         backbone-only terms (products, functions of aux states) whose coefficient is 0 and that
@@ -1291,18 +1300,14 @@ def _zero_hnfn(X: np.ndarray, kw: Mapping):
     return m
 
 
-def _y_clipped(m: "CoupledIdentifier", j: int, ro: int, N: int, p: float, hy: np.ndarray) -> bool:
+def _y_clipped(m: "CoupledIdentifier", j: int, p: float) -> bool:
     """Whether the prediction guard (y_clip) holds sub-model j's prediction ``p`` at a bound."""
     lim = float(m._SF[j, K.SF_Y_CLIP])
-    o = int(m._SI[j, 0])
-    if not lim > 0:
+    r = m._own_row(j)
+    if not (lim > 0 and r >= 0):
         return False
-    for q in range(N):
-        kind, idx, lag = (int(v) for v in m._RI[ro + q])
-        if kind == K.KIND_OUTPUT and idx == o and lag == 0:
-            off, sc = m._RF[ro + q, K.RF_OFFSET], m._RF[ro + q, K.RF_SCALE]
-            return bool(p >= off + lim * sc or p <= off - lim * sc)
-    return False
+    off, sc = m._RF[r, K.RF_OFFSET], m._RF[r, K.RF_SCALE]
+    return bool(p >= off + lim * sc or p <= off - lim * sc)
 
 
 def _range_of(X: np.ndarray) -> np.ndarray:
@@ -1650,7 +1655,7 @@ class OnlineIdentifier:
             size = self._block_size(N, R, nh)
             v, xs, ins = np.empty(N), np.empty(N), np.empty(N)  # v: the N regressor values the backbone reads
             K.sub_regressors(m._SI, m._SF, m._RI, m._RF, j, hy, hu, aux, xs, ins, v)
-            if not _y_clipped(m, j, ro, N, pred[out], hy):
+            if not _y_clipped(m, j, pred[out]):
                 x = np.ascontiguousarray(xprev[j, :nh])
                 c = m._cf[co:co + R * nh].reshape(R, nh)
                 s = m._sf[co:co + R * nh].reshape(R, nh)
